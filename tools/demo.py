@@ -1,0 +1,1 @@
+"""The demo `make demo` runs (grows with each issue)."""
