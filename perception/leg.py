@@ -230,3 +230,78 @@ def thigh_pitch_from_rotation(R: np.ndarray) -> float:
     """Hip angle (flexion +) of a thigh orientation: the sagittal tilt of its z axis."""
     z = np.asarray(R)[:, 2]
     return math.atan2(-z[0], z[2])
+
+
+@dataclass(frozen=True)
+class LegState:
+    """The prosthesis leg's state at one instant, as the controller sends it (``SSLG`` message).
+
+    Parameters
+    ----------
+    timestamp_s : float
+        Controller clock, seconds.
+    stance : bool
+        Prosthesis foot on the ground (ground reaction force above the threshold T).
+    thigh_pitch_rad : float
+        Hip angle theta_h from the thigh IMU (flexion +).
+    thigh_roll_rad : float
+        Thigh roll about the world x axis (left side down +).
+    knee_rad : float
+        Knee flexion theta_k (0 straight).
+    ankle_rad : float
+        Ankle dorsiflexion theta_a (0 = perpendicular to the shank).
+    grf_n : float
+        Prosthesis ground reaction force, newtons.
+    toe_x_m, toe_z_m : float
+        Prosthesis toe in the world frame.
+    foot_y_m : float
+        Lateral position of the foot's sagittal plane (world y).
+
+    Examples
+    --------
+    >>> s = LegState(0.0, True, -0.2, 0.0, 0.3, 0.1, 600.0, 0.0, 0.0)
+    >>> bool(world_from_camera_leg(s.thigh_pitch_rad, s.knee_rad, s.ankle_rad, (s.toe_x_m, s.toe_z_m))[2, 3] > 0)
+    True
+    """
+
+    timestamp_s: float
+    stance: bool
+    thigh_pitch_rad: float
+    thigh_roll_rad: float
+    knee_rad: float
+    ankle_rad: float
+    grf_n: float
+    toe_x_m: float
+    toe_z_m: float
+    foot_y_m: float = 0.0
+
+    def __post_init__(self):
+        for name in ("timestamp_s", "thigh_pitch_rad", "thigh_roll_rad", "knee_rad", "ankle_rad", "grf_n",
+                     "toe_x_m", "toe_z_m", "foot_y_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v)):
+                raise ValueError(f"LegState.{name}: expected a finite number, got {v!r}")
+        if abs(self.thigh_pitch_rad) > math.pi / 2 or abs(self.thigh_roll_rad) > math.pi / 2:
+            raise ValueError(f"LegState: thigh pitch/roll beyond +-90 deg: {self.thigh_pitch_rad}, {self.thigh_roll_rad}")
+        if not -0.2 <= self.knee_rad <= math.radians(120):
+            raise ValueError(f"LegState.knee_rad: expected -0.2 to 2.09 rad, got {self.knee_rad}")
+
+    def world_from_camera(self, geometry: LegGeometry = LegGeometry(), mount: CameraMount = CameraMount()) -> np.ndarray:
+        """Camera pose implied by this state (see :func:`world_from_camera_leg`)."""
+        return world_from_camera_leg(self.thigh_pitch_rad, self.knee_rad, self.ankle_rad,
+                                     (self.toe_x_m, self.toe_z_m), self.foot_y_m, self.thigh_roll_rad,
+                                     geometry, mount)
+
+    def to_dict(self) -> dict:
+        return {k: (bool(v) if k == "stance" else float(v)) for k, v in self.__dict__.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LegState":
+        if not isinstance(d, dict):
+            raise ValueError(f"leg state: expected a JSON object, got {type(d).__name__}")
+        names = [f for f in cls.__dataclass_fields__]
+        required = [n for n in names if n not in ("foot_y_m",)]
+        missing = [n for n in required if n not in d]
+        if missing:
+            raise ValueError(f"leg state: missing field(s) {missing}")
+        return cls(**{n: (bool(d[n]) if n == "stance" else float(d[n])) for n in names if n in d})
