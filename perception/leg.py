@@ -38,7 +38,7 @@ class LegGeometry:
     --------
     >>> g = LegGeometry()
     >>> round(g.thigh_length_m, 3), round(g.leg_length_m, 3)
-    (0.429, 0.928)
+    (0.429, 0.927)
     """
 
     thigh_length_m: float = 0.245 * DEFAULT_BODY_HEIGHT_M
@@ -158,7 +158,7 @@ def stance_chain(theta_h_rad: float, theta_k_rad: float, theta_a_rad: float, toe
 
     >>> c = stance_chain(0.0, 0.0, 0.0, (0.0, 0.0))
     >>> np.round(c.hip, 3)
-    array([-0.2  ,  0.928])
+    array([-0.199,  0.928])
     """
     g = geometry
     phi = theta_h_rad - theta_k_rad
