@@ -64,9 +64,10 @@ TIMELINE_SAMPLE = "sample"
 TIMELINE_FRAME = "frame"
 TIMELINE_TIME = "time"
 
-#: Phase numbering in the swing records: 0 stance / before swing, 1-3 the paper's phases.
-PHASE_NAMES = {0: "stance", 1: "phase 1: lift", 2: "phase 2: tangent", 3: "phase 3: land"}
-PHASE_COLORS = {0: (150, 150, 150), 1: (255, 150, 40), 2: (60, 200, 90), 3: (190, 110, 255)}
+#: Phase numbering of the swing records (as control's ActuatorCommand.phase): 0 stance, 1-3 the
+#: paper's phases, 4 the end of phase three where the knee mirrors the hip.
+PHASE_NAMES = {0: "stance", 1: "phase 1: lift", 2: "phase 2: tangent", 3: "phase 3: land", 4: "phase 3: mirror hip"}
+PHASE_COLORS = {0: (150, 150, 150), 1: (255, 150, 40), 2: (60, 200, 90), 3: (190, 110, 255), 4: (255, 90, 200)}
 
 _C_STRIP = (255, 140, 0)
 _C_KEYPOINT = (255, 50, 50)
@@ -98,7 +99,7 @@ class JointSpaceFrame:
     theta_h_rad, theta_k_rad : float
         Current P^t: hip angle (flexion +) and knee angle (flexion +).
     phase : int
-        0 (stance) or the paper's phase 1, 2, 3.
+        0 (stance), the paper's phase 1, 2, 3, or 4 (phase three mirroring the hip), see :data:`PHASE_NAMES`.
     m_x_polygon_rad, m_z_polygon_rad : (K, 2) float64
         Closed outlines (theta_h, theta_k) of M_x^t (toe not yet at the obstacle) and M_z^t (toe
         below z_m) for the current hip position, clipped to the drawn range. (0, 2) when empty.
@@ -138,7 +139,7 @@ class JointSpaceFrame:
 class SwingSeries:
     """Per-tick records of one swing (or a stretch of walking), all arrays of shape (N,).
 
-    ``time_s`` seconds; angles in radians (converted to degrees on the plot); ``phase`` 0-3;
+    ``time_s`` seconds; angles in radians (converted to degrees on the plot); ``phase`` 0-4;
     ``toe_z_m`` and ``z_m`` metres (world z).
     """
 
@@ -192,7 +193,7 @@ def blueprint(*, sagittal_bounds_m=(-0.32, 1.45, -0.14, 0.42), joint_bounds_deg=
                                    visual_bounds=rrb.VisualBounds2D(x_range=[jx0, jx1], y_range=[-jy1, -jy0]))
     series = rrb.Vertical(
         rrb.TimeSeriesView(origin="series/angles", name=VIEW_ANGLES),
-        rrb.TimeSeriesView(origin="series/phase", name=VIEW_PHASE, axis_y=rrb.ScalarAxis(range=(-0.2, 3.2))),
+        rrb.TimeSeriesView(origin="series/phase", name=VIEW_PHASE, axis_y=rrb.ScalarAxis(range=(-0.2, 4.2))),
         rrb.TimeSeriesView(origin="series/height", name=VIEW_HEIGHT),
         name="Time series",
     )
@@ -267,9 +268,9 @@ def log_static(rec: rr.RecordingStream, intrinsics: Intrinsics | None = None, *,
                            "hip theta_h (deg)", "knee theta_k (deg)")
     rec.log("joint/axes/grid", grid, static=True)
     rec.log("joint/axes/ticks", ticks, static=True)
-    legend = [PHASE_NAMES[k] for k in (1, 2, 3)]
-    rec.log("joint/legend", rr.Points2D([[-28.0 + 24.0 * i, -98.0] for i in range(3)],
-                                        colors=[PHASE_COLORS[k] for k in (1, 2, 3)], radii=_UI(5.0),
+    legend = [PHASE_NAMES[k] for k in (1, 2, 3, 4)]
+    rec.log("joint/legend", rr.Points2D([[-26.0 + 21.0 * (i % 2) * 1.6, -101.0 + 6.0 * (i // 2)] for i in range(4)],
+                                        colors=[PHASE_COLORS[k] for k in (1, 2, 3, 4)], radii=_UI(5.0),
                                         labels=legend, show_labels=True), static=True)
     rec.log("joint/limits", rr.LineStrips2D([[[-30.0, -85.0], [40.0, -85.0]]], colors=[(255, 80, 80)],
                                             radii=_UI(1.0), labels=["knee limit 85 deg"], show_labels=True),
@@ -278,7 +279,7 @@ def log_static(rec: rr.RecordingStream, intrinsics: Intrinsics | None = None, *,
         "series/angles/theta_h_deg": ("theta_h", (70, 170, 255)),
         "series/angles/theta_k_cmd_deg": ("theta_k command", (255, 150, 40)),
         "series/angles/theta_k_deg": ("theta_k measured", (255, 255, 255)),
-        "series/phase/phase": ("phase", (190, 110, 255)),
+        "series/phase/phase": ("phase (4: mirror hip)", (190, 110, 255)),
         "series/height/toe_z_m": ("toe z", (255, 255, 0)),
         "series/height/z_m": ("z_m", _C_ZM),
     }
