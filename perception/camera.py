@@ -232,3 +232,88 @@ def project_points(intr: Intrinsics, points_camera: np.ndarray) -> np.ndarray:
     """
     p = np.asarray(points_camera, dtype=np.float64)
     return np.stack([p[:, 0] / p[:, 2] * intr.fx + intr.ppx, p[:, 1] / p[:, 2] * intr.fy + intr.ppy], axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class BlockRays:
+    """Pixel rays precomputed once per intrinsics in square blocks, for deprojecting only some pixels.
+
+    The image is cut into ``block_px`` x ``block_px`` blocks (padded at the right/bottom edges);
+    inside a block every ``stride``-th row and column is used. ``rx``, ``ry`` hold those pixels'
+    ray slopes (x/z and y/z of :func:`pixel_rays`, float32, shape (rows_b, cols_b, n) with
+    n = (block_px / stride)**2); ``coarse_rx``, ``coarse_ry`` the slopes of each block's centre
+    pixel, shape (rows_b, cols_b). The pipeline samples the centres to find the blocks that can hold
+    points of the sagittal strip, then deprojects only those blocks.
+
+    Examples
+    --------
+    >>> br = BlockRays.build(Intrinsics.d435_default(), 8)
+    >>> br.rx.shape, br.coarse_rx.shape
+    ((60, 106, 64), (60, 106))
+    >>> BlockRays.build(Intrinsics.d435_default(), 8, stride=2).rx.shape
+    (60, 106, 16)
+    """
+
+    intrinsics: Intrinsics
+    block_px: int
+    stride: int
+    rx: np.ndarray
+    ry: np.ndarray
+    coarse_rx: np.ndarray
+    coarse_ry: np.ndarray
+
+    @classmethod
+    def build(cls, intr: Intrinsics, block_px: int = 8, rays: np.ndarray | None = None,
+              stride: int = 1) -> "BlockRays":
+        if not isinstance(block_px, (int, np.integer)) or not 1 <= block_px <= 64:
+            raise ValueError(f"block_px: expected an integer in 1..64, got {block_px!r}")
+        if not isinstance(stride, (int, np.integer)) or stride < 1 or block_px % stride:
+            raise ValueError(f"stride: expected a positive integer dividing block_px={block_px}, got {stride!r}")
+        b, s = int(block_px), int(stride)
+        r = pixel_rays(intr) if rays is None else np.asarray(rays, dtype=np.float64)
+        if r.shape != (intr.height, intr.width, 3):
+            raise ValueError(f"rays: expected shape {(intr.height, intr.width, 3)}, got {r.shape}")
+        hb, wb = -(-intr.height // b), -(-intr.width // b)
+        pad = np.zeros((hb * b, wb * b, 2), dtype=np.float32)
+        pad[:intr.height, :intr.width] = r[..., :2]
+        blocks = pad.reshape(hb, b, wb, b, 2)[:, ::s, :, ::s].transpose(0, 2, 1, 3, 4).reshape(hb, wb, (b // s) ** 2, 2)
+        c = b // 2
+        coarse = pad[c::b, c::b]
+        return cls(intr, b, s, np.ascontiguousarray(blocks[..., 0]), np.ascontiguousarray(blocks[..., 1]),
+                   np.ascontiguousarray(coarse[..., 0]), np.ascontiguousarray(coarse[..., 1]))
+
+    def depth_blocks(self, depth: np.ndarray) -> np.ndarray:
+        """A (rows_b, cols_b, b/s, b/s) view (a padded copy if the size is not a multiple) of a depth image."""
+        b, s = self.block_px, self.stride
+        hb, wb = self.rx.shape[:2]
+        h, w = depth.shape
+        if (h, w) != (hb * b, wb * b):
+            pad = np.zeros((hb * b, wb * b), dtype=depth.dtype)
+            pad[:h, :w] = depth
+            depth = pad
+        return depth.reshape(hb, b, wb, b)[:, ::s, :, ::s].transpose(0, 2, 1, 3)
+
+    def coarse_depth(self, depth: np.ndarray) -> np.ndarray:
+        """Depth at each block's centre pixel (0 in the padding)."""
+        b, c = self.block_px, self.block_px // 2
+        hb, wb = self.rx.shape[:2]
+        out = depth[c::b, c::b]
+        if out.shape != (hb, wb):
+            full = np.zeros((hb, wb), dtype=depth.dtype)
+            full[:out.shape[0], :out.shape[1]] = out
+            out = full
+        return out
+
+
+_BLOCK_CACHE: dict = {}
+
+
+def block_rays(intr: Intrinsics, block_px: int = 8, stride: int = 1) -> BlockRays:
+    """Cached :class:`BlockRays` for these intrinsics (built once, a few tens of ms)."""
+    key = (intr, int(block_px), int(stride))
+    br = _BLOCK_CACHE.get(key)
+    if br is None:
+        if len(_BLOCK_CACHE) > 8:
+            _BLOCK_CACHE.clear()
+        br = _BLOCK_CACHE[key] = BlockRays.build(intr, block_px, stride=stride)
+    return br

@@ -115,3 +115,230 @@ class ObstacleEstimate:
             "rises": [{"height_m": r.height_m, "distance_m": r.distance_m, "tread_m": r.tread_m} for r in self.rises],
             "n_points": dict(self.n_points), "timings_ms": dict(self.timings_ms),
         }
+
+
+# ----------------------------------------------------------------------------- extraction
+#
+# The paper (section on perception): z_m' is the maximum elevation of the key points and x_c the
+# horizontal distance from the toe to the largest elevation change; z_m = max(z_m', z_t) + delta,
+# delta = 1 cm, and x_c = 20 cm when z_m' <= z_t. Readings fixed here:
+#
+# * "largest elevation change" is the largest *increase* between consecutive key points (a drop
+#   behind an obstacle is not something the toe can hit), and its location is the x where the
+#   key-point polyline crosses the middle of that increase.
+# * The comparison z_m' <= z_t carries a 1 micrometre floating-point tolerance (noise-free level
+#   ground computes to +-1e-16 m); it is not a threshold. The optional threshold is
+#   ``min_obstacle_height_m``: z_m' <= z_t + min_obstacle_height_m is treated as level ground.
+# * Refined mode (an option measured against the paper's rule in docs/perception.md) segments the
+#   key-point profile into plateaus and transitions, then measures each from the raw points:
+#   a rise's front is a low quantile of the x of the raw points above its mid-height near it
+#   (K-means centroids smear a vertical face by centimetres), a plateau's height the median z of the
+#   raw points on it; z_m' is the highest plateau (never below the highest key point) and x_c the
+#   front of the rise with the largest height gain.
+
+#: Floating-point tolerance of the comparison z_m' <= z_t (metres), not a threshold.
+_Z_EPS_M = 1e-6
+
+
+@dataclass(frozen=True)
+class ExtractionConfig:
+    """Parameters of :func:`extract_obstacle` (metres).
+
+    mode : "paper" (the paper's rule on the key points) or "refined" (raw-point refinement)
+    delta_m : safety margin added to the obstacle height (paper: 1 cm)
+    fallback_x_c_m : x_c when nothing rises above the toe (paper: 20 cm)
+    min_obstacle_height_m : z_m' at most this far above the toe counts as level ground (paper: 0)
+    step_m : a change between consecutive key points larger than this is part of a transition
+    rise_min_m : a transition lower than this is not a rise (it stays inside its plateau)
+    window_m : raw points this far beyond a transition's key points are used to locate it
+    face_quantile : quantile of x of the raw points above mid-height taken as a rise's front
+    """
+
+    mode: str = "paper"
+    delta_m: float = DELTA_M
+    fallback_x_c_m: float = FALLBACK_X_C_M
+    min_obstacle_height_m: float = 0.0
+    step_m: float = 0.005
+    rise_min_m: float = 0.02
+    window_m: float = 0.02
+    face_quantile: float = 0.02
+
+    def __post_init__(self):
+        if self.mode not in ("paper", "refined"):
+            raise ValueError(f"mode: expected 'paper' or 'refined', got {self.mode!r}")
+        for name in ("delta_m", "fallback_x_c_m", "min_obstacle_height_m", "step_m", "rise_min_m", "window_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"ExtractionConfig.{name}: expected a finite number >= 0 m, got {v!r}")
+        if not 0 <= self.face_quantile < 0.5:
+            raise ValueError(f"ExtractionConfig.face_quantile: expected 0 to 0.5, got {self.face_quantile!r}")
+
+
+def _crossing_x(kp: np.ndarray, i0: int, i1: int, z_mid: float) -> float:
+    """x where the key-point polyline between indices i0..i1 first crosses z_mid (going either way)."""
+    for i in range(i0, i1):
+        za, zb = kp[i, 1], kp[i + 1, 1]
+        if (za - z_mid) * (zb - z_mid) <= 0 and za != zb:
+            return float(kp[i, 0] + (z_mid - za) / (zb - za) * (kp[i + 1, 0] - kp[i, 0]))
+    return float(0.5 * (kp[i0, 0] + kp[i1, 0]))
+
+
+def _transitions(kp: np.ndarray, step_m: float, rise_min_m: float):
+    """Runs of consecutive same-sign key-point changes larger than step_m, at least rise_min_m in total.
+
+    Returns a list of (i_start, i_end, sign) with key-point indices bounding each run.
+    """
+    dz = np.diff(kp[:, 1])
+    out = []
+    i = 0
+    while i < len(dz):
+        if abs(dz[i]) > step_m:
+            s = 1 if dz[i] > 0 else -1
+            j = i
+            while j + 1 < len(dz) and abs(dz[j + 1]) > step_m and (dz[j + 1] > 0) == (s > 0):
+                j += 1
+            if abs(kp[j + 1, 1] - kp[i, 1]) >= rise_min_m:
+                out.append((i, j + 1, s))
+            i = j + 1
+        else:
+            i += 1
+    return out
+
+
+def elevation_profile(keypoints: np.ndarray, points_xz: np.ndarray | None = None,
+                      config: ExtractionConfig = ExtractionConfig()):
+    """Plateaus and transitions of an elevation map, located on the raw points if they are given.
+
+    Parameters
+    ----------
+    keypoints : (K, 2) float, (x, z) sorted by x, world frame, metres
+    points_xz : (N, 2) float, optional
+        The raw sagittal points; without them every figure comes from the key points.
+    config : ExtractionConfig
+
+    Returns
+    -------
+    plateaus : list of (x_start_m, x_end_m, height_m)
+    transitions : list of (x_m, sign) between consecutive plateaus (+1 rise, -1 drop)
+
+    Examples
+    --------
+    >>> kp = np.array([[0.1, 0.0], [0.3, 0.0], [0.5, 0.08], [0.7, 0.08]])
+    >>> plateaus, trans = elevation_profile(kp)
+    >>> [(round(a, 2), round(b, 2), round(h, 2)) for a, b, h in plateaus], trans
+    ([(0.1, 0.4, 0.0), (0.4, 0.7, 0.08)], [(0.4, 1)])
+    """
+    kp = np.asarray(keypoints, dtype=np.float64)
+    trans = _transitions(kp, config.step_m, config.rise_min_m)
+    pts = None if points_xz is None or len(points_xz) == 0 else np.asarray(points_xz, dtype=np.float64)
+    xs = []
+    for i0, i1, s in trans:
+        z_mid = 0.5 * (kp[i0, 1] + kp[i1, 1])
+        x = _crossing_x(kp, i0, i1, z_mid)
+        if pts is not None:
+            lo, hi = kp[i0, 0] - config.window_m, kp[i1, 0] + config.window_m
+            near = pts[(pts[:, 0] >= lo) & (pts[:, 0] <= hi)]
+            # the upper side of the change: for a rise the top is after it, for a drop before it
+            up = near[near[:, 1] > z_mid, 0]
+            if len(up):
+                q = config.face_quantile if s > 0 else 1.0 - config.face_quantile
+                x = float(np.quantile(up, q))
+        xs.append(x)
+    x_first = float(kp[0, 0]) if pts is None else float(min(kp[0, 0], pts[:, 0].min()))
+    x_last = float(kp[-1, 0]) if pts is None else float(max(kp[-1, 0], pts[:, 0].max()))
+    edges = [x_first] + xs + [x_last]
+    bounds = [0] + [i1 for _, i1, _ in trans]
+    ends = [i0 for i0, _, _ in trans] + [len(kp) - 1]
+    plateaus = []
+    for p in range(len(edges) - 1):
+        h = float(kp[bounds[p]:ends[p] + 1, 1].mean())
+        if pts is not None:
+            a, b = edges[p], edges[p + 1]
+            pad = 0.001 if b - a > 0.004 else 0.0
+            on = pts[(pts[:, 0] > a + pad) & (pts[:, 0] < b - pad), 1]
+            if len(on):
+                h = float(np.median(on))
+        plateaus.append((edges[p], edges[p + 1], h))
+    return plateaus, [(x, s) for x, (_, _, s) in zip(xs, trans)]
+
+
+def rises_from_profile(plateaus, transitions, toe_x_m: float) -> tuple:
+    """The rises (steps up) of a profile as :class:`Rise` items, distances from the toe.
+
+    The tread is the plateau after the rise up to the next transition or the end of the visible
+    profile (a lower bound there).
+    """
+    out = []
+    for k, (x, s) in enumerate(transitions):
+        if s > 0:
+            a, b, h = plateaus[k + 1]
+            out.append(Rise(height_m=float(h), distance_m=float(x - toe_x_m), tread_m=float(b - a)))
+    return tuple(out)
+
+
+def extract_obstacle(keypoints: np.ndarray, toe_xz_m, points_xz: np.ndarray | None = None,
+                     config: ExtractionConfig = ExtractionConfig(), **fields) -> ObstacleEstimate:
+    """z_m and x_c from the elevation map (the paper's rule, or refined on the raw points).
+
+    Parameters
+    ----------
+    keypoints : (K, 2) float
+        Key points (x, z), world frame, metres, sorted by x; K >= 1.
+    toe_xz_m : (2,) float
+        Toe (x, z) at capture, world frame; z_t = toe_xz_m[1].
+    points_xz : (N, 2) float, optional
+        Raw cropped sagittal points (refined mode uses them; paper mode only for the rises' treads).
+    config : ExtractionConfig
+    **fields
+        Passed to :class:`ObstacleEstimate` (timestamp_s, n_points, timings_ms).
+
+    Examples
+    --------
+    An 8 cm box whose front is 40 cm ahead of a toe at the origin:
+
+    >>> kp = np.array([[0.1, 0.0], [0.3, 0.0], [0.5, 0.08], [0.7, 0.08]])
+    >>> e = extract_obstacle(kp, (0.0, 0.0))
+    >>> round(e.z_m, 3), round(e.x_c, 3), e.fallback, e.rises[0].height_m
+    (0.09, 0.4, False, 0.08)
+
+    Level ground takes the paper's fallback:
+
+    >>> e = extract_obstacle(np.array([[0.1, 0.0], [0.5, 0.0]]), (0.0, 0.0))
+    >>> e.fallback, e.x_c, round(e.z_m, 3)
+    (True, 0.2, 0.01)
+    """
+    kp = np.asarray(keypoints, dtype=np.float64)
+    if kp.ndim != 2 or kp.shape[1] != 2 or len(kp) == 0:
+        raise ValueError(f"keypoints: expected shape (K, 2) with K >= 1, got {kp.shape}")
+    kp = kp[np.argsort(kp[:, 0], kind="stable")]
+    toe = np.asarray(toe_xz_m, dtype=np.float64)
+    toe_x, z_t = float(toe[0]), float(toe[1])
+    refined = config.mode == "refined"
+    pts = points_xz if refined else None
+    plateaus, trans = elevation_profile(kp, pts, config)
+    rises = rises_from_profile(plateaus, trans, toe_x)
+
+    # the paper's literal reading on the key points
+    if len(kp) >= 2:
+        dz = np.diff(kp[:, 1])
+        i = int(np.argmax(dz))
+        x_change = _crossing_x(kp, i, i + 1, 0.5 * (kp[i, 1] + kp[i + 1, 1]))
+    else:
+        x_change = float(kp[0, 0])
+    z_raw = float(kp[:, 1].max())
+    x_raw = x_change - toe_x
+    if refined:
+        z_raw = max(z_raw, max(h for _, _, h in plateaus))
+        if rises:
+            gains = [plateaus[k + 1][2] - plateaus[k][2] for k, (_, s) in enumerate(trans) if s > 0]
+            x_raw = rises[int(np.argmax(gains))].distance_m
+    fallback = z_raw <= z_t + config.min_obstacle_height_m + _Z_EPS_M
+    z_m = max(z_raw, z_t) + config.delta_m
+    x_c = config.fallback_x_c_m if fallback else x_raw
+    if refined:
+        elevation = np.array([[x, h] for a, b, h in plateaus for x in (a, b)])
+    else:
+        elevation = kp.copy()
+    return ObstacleEstimate(z_m=z_m, x_c=x_c, z_m_raw=z_raw, x_c_raw=x_raw, fallback=bool(fallback), valid=True,
+                            reason="ok", keypoints=kp, elevation=elevation, rises=rises, toe_xz_m=toe,
+                            mode=config.mode, **fields)
