@@ -54,28 +54,34 @@ def prebin(points_xz: np.ndarray, bin_m: float = BIN_M):
     >>> np.round(s, 4).tolist(), w.tolist()
     ([[0.0015, 0.0], [0.5, 0.1]], [2.0, 1.0])
     """
-    p = np.asarray(points_xz, dtype=np.float64)
+    p = np.asarray(points_xz)
     if p.ndim != 2 or p.shape[1] != 2:
         raise ValueError(f"points_xz: expected shape (N, 2), got {p.shape}")
+    return prebin_columns(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), bin_m)
+
+
+def prebin_columns(x: np.ndarray, z: np.ndarray, bin_m: float = BIN_M):
+    """:func:`prebin` on separate contiguous x and z arrays (the pipeline's layout; faster)."""
     if bin_m < 0:
         raise ValueError(f"bin_m: expected >= 0 metres, got {bin_m}")
-    if len(p) == 0 or bin_m == 0:
-        return p.copy(), np.ones(len(p))
-    lo = p.min(axis=0)
-    ij = ((p - lo) * (1.0 / bin_m)).astype(np.int64)
-    nz = int(ij[:, 1].max()) + 1
-    cell = ij[:, 0] * nz + ij[:, 1]
-    n_cells = int(cell.max()) + 1
-    if n_cells <= 4 * len(p) + 4096:
+    if len(x) == 0 or bin_m == 0:
+        return np.stack([x, z], axis=1).astype(np.float64), np.ones(len(x))
+    inv = 1.0 / bin_m
+    ix = ((x - x.min()) * inv).astype(np.intp)
+    iz = ((z - z.min()) * inv).astype(np.intp)
+    nz = int(iz.max()) + 1
+    cell = ix * nz + iz
+    n_cells = (int(ix.max()) + 1) * nz
+    if n_cells <= 4 * len(x) + 65536:
         counts = np.bincount(cell, minlength=n_cells)
         occ = np.flatnonzero(counts)
-        sx = np.bincount(cell, weights=p[:, 0], minlength=n_cells)[occ]
-        sz = np.bincount(cell, weights=p[:, 1], minlength=n_cells)[occ]
+        sx = np.bincount(cell, weights=x, minlength=n_cells)[occ]
+        sz = np.bincount(cell, weights=z, minlength=n_cells)[occ]
         w = counts[occ].astype(np.float64)
     else:  # sparse grid (a long, tall range): sort instead of a dense histogram
-        occ, inv, cnt = np.unique(cell, return_inverse=True, return_counts=True)
-        sx = np.bincount(inv, weights=p[:, 0])
-        sz = np.bincount(inv, weights=p[:, 1])
+        occ, inv_idx, cnt = np.unique(cell, return_inverse=True, return_counts=True)
+        sx = np.bincount(inv_idx, weights=x)
+        sz = np.bincount(inv_idx, weights=z)
         w = cnt.astype(np.float64)
     return np.stack([sx / w, sz / w], axis=1), w
 
@@ -122,12 +128,31 @@ def _lloyd_numpy(x: np.ndarray, w: np.ndarray, centres: np.ndarray, max_iter: in
     return c, lab, float((w * d2[np.arange(len(x)), lab]).sum())
 
 
+_CONTROLLER = None
+
+
+def _single_thread():
+    """A context limiting OpenMP to one thread (created once; entering it costs ~10 us).
+
+    scikit-learn's Lloyd loop is OpenMP-parallel; on a few hundred samples the threads only
+    synchronise, and when the other core is busy every barrier waits for a time slice (measured:
+    0.6 ms single-threaded versus 16 ms with two threads on a loaded 2-core machine).
+    """
+    global _CONTROLLER
+    if _CONTROLLER is None:
+        from threadpoolctl import ThreadpoolController
+
+        _CONTROLLER = ThreadpoolController()
+    return _CONTROLLER.limit(limits=1, user_api="openmp")
+
+
 def _kmeans(x, w, init, backend: str, max_iter: int):
     if backend == "sklearn":
         from sklearn.cluster import KMeans
 
         km = KMeans(n_clusters=len(init), init=init, n_init=1, max_iter=max_iter, algorithm="lloyd")
-        km.fit(x, sample_weight=w)
+        with _single_thread():
+            km.fit(x, sample_weight=w)
         return km.cluster_centers_, km.labels_, float(km.inertia_)
     if backend == "numpy":
         return _lloyd_numpy(x, w, init, max_iter=max_iter)
@@ -197,6 +222,12 @@ def kmeans_keypoints(points_xz: np.ndarray, n_clusters: int = N_CLUSTERS, bin_m:
     if method not in ("kmeans", "global"):
         raise ValueError(f"method: expected 'kmeans' or 'global', got {method!r}")
     samples, weights = prebin(points_xz, bin_m)
+    return keypoints_from_samples(samples, weights, n_clusters, method, backend, max_iter)
+
+
+def keypoints_from_samples(samples: np.ndarray, weights: np.ndarray, n_clusters: int = N_CLUSTERS,
+                           method: str = "kmeans", backend: str = "sklearn", max_iter: int = 100) -> np.ndarray:
+    """The K-means part of :func:`kmeans_keypoints` on weighted samples (e.g. from :func:`prebin_columns`)."""
     if len(samples) == 0:
         return np.zeros((0, 2))
     if method == "global":

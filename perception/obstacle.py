@@ -230,35 +230,40 @@ def elevation_profile(keypoints: np.ndarray, points_xz: np.ndarray | None = None
     """
     kp = np.asarray(keypoints, dtype=np.float64)
     trans = _transitions(kp, config.step_m, config.rise_min_m)
-    pts = None if points_xz is None or len(points_xz) == 0 else np.asarray(points_xz, dtype=np.float64)
+    have_pts = points_xz is not None and len(points_xz) > 0
+    if have_pts:
+        p = np.asarray(points_xz)
+        px, pz = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
     xs = []
     for i0, i1, s in trans:
         z_mid = 0.5 * (kp[i0, 1] + kp[i1, 1])
         x = _crossing_x(kp, i0, i1, z_mid)
-        if pts is not None:
+        if have_pts:
             lo, hi = kp[i0, 0] - config.window_m, kp[i1, 0] + config.window_m
-            near = pts[(pts[:, 0] >= lo) & (pts[:, 0] <= hi)]
             # the upper side of the change: for a rise the top is after it, for a drop before it
-            up = near[near[:, 1] > z_mid, 0]
+            up = px[(px >= lo) & (px <= hi) & (pz > z_mid)]
             if len(up):
                 q = config.face_quantile if s > 0 else 1.0 - config.face_quantile
                 x = float(np.quantile(up, q))
         xs.append(x)
-    x_first = float(kp[0, 0]) if pts is None else float(min(kp[0, 0], pts[:, 0].min()))
-    x_last = float(kp[-1, 0]) if pts is None else float(max(kp[-1, 0], pts[:, 0].max()))
+    x_first = float(kp[0, 0]) if not have_pts else float(min(kp[0, 0], px.min()))
+    x_last = float(kp[-1, 0]) if not have_pts else float(max(kp[-1, 0], px.max()))
     edges = [x_first] + xs + [x_last]
     bounds = [0] + [i1 for _, i1, _ in trans]
     ends = [i0 for i0, _, _ in trans] + [len(kp) - 1]
     plateaus = []
-    for p in range(len(edges) - 1):
-        h = float(kp[bounds[p]:ends[p] + 1, 1].mean())
-        if pts is not None:
-            a, b = edges[p], edges[p + 1]
-            pad = 0.001 if b - a > 0.004 else 0.0
-            on = pts[(pts[:, 0] > a + pad) & (pts[:, 0] < b - pad), 1]
+    for k in range(len(edges) - 1):
+        h = float(kp[bounds[k]:ends[k] + 1, 1].mean())
+        if have_pts:
+            a, b = edges[k], edges[k + 1]
+            if len(edges) == 2:
+                on = pz  # one plateau: every point
+            else:
+                pad = 0.001 if b - a > 0.004 else 0.0
+                on = pz[(px > a + pad) & (px < b - pad)]
             if len(on):
                 h = float(np.median(on))
-        plateaus.append((edges[p], edges[p + 1], h))
+        plateaus.append((edges[k], edges[k + 1], h))
     return plateaus, [(x, s) for x, (_, _, s) in zip(xs, trans)]
 
 

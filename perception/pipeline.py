@@ -27,7 +27,7 @@ import numpy as np
 
 from .camera import BlockRays, Intrinsics, block_rays
 from .crop import StripLimits, candidate_blocks
-from .keypoints import BIN_M, N_CLUSTERS, kmeans_keypoints
+from .keypoints import BIN_M, N_CLUSTERS, keypoints_from_samples, prebin_columns
 from .obstacle import DELTA_M, FALLBACK_X_C_M, ExtractionConfig, ObstacleEstimate, extract_obstacle
 from .transform import pose_problem
 
@@ -293,8 +293,12 @@ def estimate_obstacle(depth, intrinsics: Intrinsics, world_from_camera, toe_xz_m
     t4 = time.perf_counter()
     timings["project"] = (t4 - t3) * 1e3
 
-    kp = kmeans_keypoints(xz, config.n_clusters, config.bin_m, config.kmeans_method, config.kmeans_backend)
+    samples, weights = prebin_columns(xw, zw, config.bin_m)
+    t45 = time.perf_counter()
+    kp = keypoints_from_samples(samples, weights, config.n_clusters, config.kmeans_method, config.kmeans_backend)
     t5 = time.perf_counter()
+    timings["prebin"] = (t45 - t4) * 1e3
+    timings["kmeans"] = (t5 - t45) * 1e3
     timings["keypoints"] = (t5 - t4) * 1e3
     counts["keypoints"] = int(len(kp))
 
