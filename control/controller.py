@@ -49,7 +49,7 @@ from perception.leg import LegGeometry
 from perception.obstacle import DELTA_M, FALLBACK_X_C_M, ObstacleEstimate
 
 from .kinematics import SwingModel
-from .regions import EMPTY, FULL, OK, mx_edge, mz_boundary, mz_peak
+from .regions import EMPTY, FULL, OK, mx_edge, mz_boundary, mz_level_crossing, mz_peak
 
 __all__ = ["ControllerConfig", "SensorReading", "ActuatorCommand", "StateMachine", "SwingController",
            "STANCE", "SWING", "KNEE_MIN_RAD", "KNEE_MAX_RAD"]
@@ -274,6 +274,8 @@ class SwingController:
         self.config = config
         self.model = SwingModel.from_geometry(geometry)
         self.geometry = geometry
+        self._h_a = geometry.ankle_height_m
+        self._l_t = geometry.toe_length_m
         self.state_machine = StateMachine(config.grf_threshold_n, on_swing=self._on_swing, on_stance=self._on_stance)
         self._estimate = None
         self._estimate_received_s = -math.inf
@@ -448,22 +450,30 @@ class SwingController:
         thd = s.hip_velocity_rad_s
         xh, zh = s.hip_x_m, s.hip_z_m
         phase = self.phase
+        z_m = self.z_m
         if phase <= 2:
+            # Until the ankle is back to perpendicular the real toe hangs lower than the model's:
+            # raise the obstacle height by that drop (0 once the foot is perpendicular).
+            phi = th - tk
+            psi = phi + s.ankle_angle_rad
+            drop = self._h_a * (math.cos(psi) - math.cos(phi)) + self._l_t * (math.sin(phi) - math.sin(psi))
+            if drop > 0.0:
+                z_m += drop
             # Heel ahead of the hip: prepare for landing (also if it happens before phase two).
             hx = xh + m.thigh_m * math.sin(th) + m.r_heel_m * math.sin(th - tk + m.beta_heel_rad)
             if hx > xh:
                 self._enter_phase(3, t)
                 phase = 3
         if phase == 1:
-            status, b, _ = mz_boundary(th, zh, self.z_m, m)
+            status, b, _ = mz_boundary(th, zh, z_m, m)
             if status == EMPTY or (status == OK and tk >= b):
                 self._enter_phase(2, t)
                 phase = 2
             else:
-                return self._phase_one_slope(th, tk, xh, zh, m, c) * thd
+                return self._phase_one_slope(th, tk, xh, zh, z_m, m, c) * thd
         if phase == 2:
             zmz = self._z_h_mz if self._mz_frozen else zh
-            status, b, k2 = mz_boundary(th, zmz, self.z_m, m)
+            status, b, k2 = mz_boundary(th, zmz, z_m, m)
             if status == FULL:
                 k2 = 0.0
             if k2 < 0.0 and not self._mz_frozen:
@@ -505,9 +515,15 @@ class SwingController:
             k = c.k_max
         return k * hv
 
-    def _phase_one_slope(self, th, tk, xh, zh, m, c) -> float:
-        # k_min: slope from P^t to the peak of M_z (peak height over the hip distance to it).
-        ok, th_p, b_p = mz_peak(zh, self.z_m, m)
+    def _phase_one_slope(self, th, tk, xh, zh, z_m, m, c) -> float:
+        # k_min: slope from P^t to the peak of M_z (its height over the hip distance to it). The
+        # peak is taken within the knee's range: where b rises past the knee limit first, that
+        # crossing is the highest reachable point of M_z's boundary (docs/control.md).
+        ok, th_p, b_p = mz_peak(zh, z_m, m)
+        if not ok or b_p > c.knee_max_rad:
+            okc, th_c = mz_level_crossing(c.knee_max_rad, zh, z_m, m)
+            if okc and (not ok or th_c < th_p):
+                ok, th_p, b_p = True, th_c, c.knee_max_rad
         if ok:
             dh = th_p - th
             if dh < c.min_hip_distance_rad:
@@ -522,7 +538,7 @@ class SwingController:
                 # The toe is at (or past) x_obs while still below z_m: lift as fast as allowed.
                 k1 = c.k1_max
             else:
-                st, b, _ = mz_boundary(th_e, zh, self.z_m, m)
+                st, b, _ = mz_boundary(th_e, zh, z_m, m)
                 if st == OK:
                     k1 = (b - tk) / dh
                 elif st == EMPTY:

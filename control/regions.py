@@ -39,7 +39,7 @@ EMPTY = 1
 #: M_z covers every knee angle (no flexion lifts the toe to z_m) / the toe is past x_obs at every hip angle.
 FULL = 2
 
-__all__ = ["OK", "EMPTY", "FULL", "mz_boundary", "mz_peak", "mx_edge", "in_mz", "in_mx"]
+__all__ = ["OK", "EMPTY", "FULL", "mz_boundary", "mz_peak", "mz_level_crossing", "mx_edge", "in_mz", "in_mx"]
 
 
 def mz_boundary(theta_h: float, z_h: float, z_m: float, model: SwingModel) -> tuple:
@@ -111,6 +111,41 @@ def mz_peak(z_h: float, z_m: float, model: SwingModel) -> tuple:
     if status != OK:
         return False, 0.0, 0.0
     return True, th, b
+
+
+def mz_level_crossing(knee_rad: float, z_h: float, z_m: float, model: SwingModel) -> tuple:
+    """Smallest hip angle at which the rising boundary b reaches the knee angle ``knee_rad``.
+
+    Solves ``b(theta_h) = kappa`` in closed form: ``z_h - z_m = E cos(theta_h - eps)`` with
+    ``g = kappa - beta``, ``E = hypot(L_t + R cos g, R sin g)``, ``eps = atan2(R sin g, L_t + R cos g)``,
+    so ``theta_h = eps - acos((z_h - z_m) / E)``. With ``kappa`` the knee limit this is where
+    M_z stops being escapable by flexing the knee: the controller's "reachable peak" of M_z.
+
+    Returns
+    -------
+    (exists, theta_h_rad)
+
+    Examples
+    --------
+    >>> from control.kinematics import SwingModel
+    >>> m = SwingModel.from_geometry()
+    >>> ok, th = mz_level_crossing(math.radians(85.0), 0.90, 0.17, m)
+    >>> ok, round(math.degrees(mz_boundary(th, 0.90, 0.17, m)[1]), 6)
+    (True, 85.0)
+    """
+    g = knee_rad - model.beta_toe_rad
+    a = model.thigh_m + model.r_toe_m * math.cos(g)
+    bb = model.r_toe_m * math.sin(g)
+    e = math.hypot(a, bb)
+    q = (z_h - z_m) / e
+    if not -1.0 <= q <= 1.0:
+        return False, 0.0
+    th = math.atan2(bb, a) - math.acos(q)
+    # Only a crossing on the boundary's valid branch (acos argument in range) counts.
+    d = z_h - z_m - model.thigh_m * math.cos(th)
+    if not -model.r_toe_m < d < model.r_toe_m:
+        return False, 0.0
+    return True, th
 
 
 def mx_edge(theta_k: float, x_h: float, x_obs: float, model: SwingModel) -> tuple:
