@@ -71,8 +71,10 @@ def frame_stages(depth, intrinsics, world_from_camera, toe_xz_m, foot_y_m: float
     """Run one depth frame through the pipeline and recompute its strip for display.
 
     The pipeline deprojects only the image blocks near the strip and keeps no intermediate
-    arrays; the viewer needs the strip, so it is recomputed here from every pixel with the same
-    definition (:func:`perception.crop.strip_mask`, the configured depth limits).
+    arrays; the viewer needs the strip, so it is recomputed here from every pixel the pipeline
+    samples (every ``pixel_stride``-th row and column) with the same definition
+    (:func:`perception.crop.strip_mask`, the configured depth limits). The tests check that the
+    two agree point for point in count.
 
     Returns
     -------
@@ -90,13 +92,14 @@ def frame_stages(depth, intrinsics, world_from_camera, toe_xz_m, foot_y_m: float
     config = config or PipelineConfig()
     est = estimate_obstacle(depth, intrinsics, world_from_camera, toe_xz_m, config, foot_y_m=foot_y_m,
                             timestamp_s=timestamp_s)
+    s = int(getattr(config, "pixel_stride", 1))
     d = np.asarray(depth)
-    dm = d.astype(np.float64) * (intrinsics.depth_units_m if d.dtype == np.uint16 else 1.0)
+    dm = d.astype(np.float64)[::s, ::s] * (intrinsics.depth_units_m if d.dtype == np.uint16 else 1.0)
     T = np.asarray(world_from_camera, dtype=np.float64)
     ok = (dm >= config.depth_min_m) & (dm <= config.depth_max_m)
     if not np.all(np.isfinite(T)) or not ok.any():
         return est, np.zeros((0, 3)), np.zeros((0, 2))
-    pc = pixel_rays(intrinsics)[ok] * dm[ok][:, None]
+    pc = pixel_rays(intrinsics)[::s, ::s][ok] * dm[ok][:, None]
     pw = pc @ T[:3, :3].T + T[:3, 3]
     m = strip_mask(pw, float(toe_xz_m[0]), float(foot_y_m), config.limits())
     return est, pw[m], project_sagittal(pw[m])

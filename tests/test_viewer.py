@@ -1,0 +1,184 @@
+"""The rerun debug viewer: files verify, read back with the logged data, blueprint, screenshots.
+
+Every ``.rrd`` here is written by the real rerun SDK, checked with the real ``rerun rrd verify`` and
+read back with rerun's own chunk reader (:func:`perception.viewer.read_rrd`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from perception import viewer
+from perception.commands import view as view_cmd
+
+
+def _parse(argv):
+    p = argparse.ArgumentParser()
+    view_cmd.register(p.add_subparsers())
+    return p.parse_args(["view", *argv])
+
+
+def _positions(entity, component):
+    """All logged rows of a component as arrays."""
+    return [np.asarray(v, dtype=np.float64) for v in entity["values"][component]]
+
+
+@pytest.fixture(scope="module")
+def box_run(tmp_path_factory):
+    """One exact ray-cast frame (8 cm box 45 cm ahead) through the CLI path, saved to .rrd."""
+    d = tmp_path_factory.mktemp("view_box")
+    path = d / "box.rrd"
+    rec = viewer.new_recording("test-box")
+    viewer.save(rec, path)
+    info = view_cmd.log_box(rec, 0.08, 0.45)
+    viewer.finish(rec)
+    return path, info, viewer.read_rrd(path)
+
+
+def test_box_rrd_verifies(box_run):
+    path, _, _ = box_run
+    out = viewer.verify_rrd(path)
+    assert "without error" in out
+
+
+def test_box_rrd_holds_every_view_with_the_logged_data(box_run):
+    _, info, summary = box_run
+    ents = summary["entities"]
+    est = info["estimate"]
+    assert est.valid and abs(est.z_m_raw - 0.08) < 0.005
+
+    # 3D: camera pose per frame, intrinsics static, depth image, strip, leg, truth box.
+    cam = ents["/world/camera"]
+    assert "Pinhole:image_from_camera" in cam["components"] and "Transform3D:translation" in cam["components"]
+    assert {"time", "sample"} <= cam["timelines"]
+    assert ents["/world/camera/depth"]["components"]["DepthImage:buffer"] == [1]
+    strip = _positions(ents["/world/strip"], "Points3D:positions")[0]
+    assert len(strip) == info["strip"] > 10000
+    # The viewer's strip (every pixel) is the pipeline's strip (pre-selected blocks): same count.
+    assert len(strip) == est.n_points["cropped"]
+    assert np.all(np.abs(strip[:, 1]) <= 0.075 + 1e-6)
+    assert len(_positions(ents["/world/leg/toe"], "Points3D:positions")[0]) == 1
+    assert ents["/world/obstacle/true"]["components"]["Boxes3D:half_sizes"] == [1]
+
+    # Sagittal map: points, key points (x, -z), z_m line, truth; static axes.
+    sag = ents["/sagittal/points"]
+    assert _positions(sag, "Points2D:positions")[0].shape == (info["points"], 2)
+    kp = _positions(ents["/sagittal/keypoints"], "Points2D:positions")[0]
+    np.testing.assert_allclose(kp, np.c_[est.keypoints[:, 0], -est.keypoints[:, 1]], atol=1e-9)
+    zm = _positions(ents["/sagittal/z_m"], "LineStrips2D:strips")[0]
+    np.testing.assert_allclose(zm[0][:, 1], -est.z_m)
+    assert "Boxes2D:half_sizes" in ents["/sagittal/truth"]["components"]
+    assert ents["/sagittal/axes/grid"]["static"]
+    # Joint space: the capture point only (no swing in a single frame).
+    p = _positions(ents["/joint/p"], "Points2D:positions")[0]
+    np.testing.assert_allclose(p, [[-20.0, -5.0]], atol=1e-9)
+
+
+def test_blueprint_names_the_views(box_run):
+    _, _, summary = box_run
+    views = {name: (cls, origin) for cls, name, origin in summary["views"] if name}
+    assert views[viewer.VIEW_3D] == ("3D", "world")
+    assert views[viewer.VIEW_SAGITTAL] == ("2D", "sagittal")
+    assert views[viewer.VIEW_JOINT] == ("2D", "joint")
+    assert views[viewer.VIEW_ANGLES][0] == views[viewer.VIEW_HEIGHT][0] == "TimeSeries"
+
+
+def test_joint_space_and_series_read_back(tmp_path):
+    path = tmp_path / "joint.rrd"
+    rec = viewer.new_recording("test-joint")
+    viewer.save(rec, path)
+    viewer.log_static(rec)
+    mx = np.radians([[-30.0, 0.0], [10.0, 0.0], [5.0, 85.0], [-30.0, 85.0]])
+    mz = np.radians([[-30.0, 0.0], [40.0, 0.0], [40.0, 30.0], [10.0, 60.0], [-30.0, 40.0]])
+    t = np.linspace(0.0, 0.6, 61)
+    traj = np.radians(np.c_[-15 + 40 * t, 120 * t * (1 - t)])
+    ph = np.where(t < 0.2, 1, np.where(t < 0.4, 2, 3))
+    for i in range(0, 61, 10):
+        f = viewer.JointSpaceFrame(float(t[i]), *traj[i], int(ph[i]), mx, mz, math.radians(10.0), 0.5, traj[i, 1])
+        c = viewer.log_joint_frame(rec, f, traj[: i + 1], ph[: i + 1])
+        assert c == {"m_x": 4, "m_z": 5, "trajectory": i + 1}
+    n = viewer.log_series(rec, viewer.SwingSeries(t, traj[:, 0], traj[:, 1], traj[:, 1], ph, 0.05 * t, 0.09 + 0 * t))
+    viewer.finish(rec)
+    viewer.verify_rrd(path)
+    ents = viewer.read_rrd(path)["entities"]
+
+    m_x = ents["/joint/m_x"]
+    assert m_x["timelines"] == {"time"} and m_x["rows"] == 7
+    outline = _positions(m_x, "LineStrips2D:strips")[0][0]
+    # Closed outline in degrees, knee negated for the y-down view.
+    np.testing.assert_allclose(outline, [[-30, 0], [10, 0], [5, -85], [-30, -85], [-30, 0]], atol=1e-9)
+    assert ents["/joint/m_z/fill"]["rows"] == 7
+    assert len(_positions(ents["/joint/m_z/fill"], "LineStrips2D:strips")[0]) > 50
+    last = ents["/joint/trajectory"]["values"]["LineStrips2D:strips"][-1]
+    assert [len(s) for s in last] == [20, 21, 22]  # three phases, joined by one shared sample
+    assert ents["/joint/tangent"]["rows"] == 7
+    for path_ in ("/series/angles/theta_h_deg", "/series/angles/theta_k_cmd_deg", "/series/angles/theta_k_deg",
+                  "/series/phase/phase", "/series/height/toe_z_m", "/series/height/z_m"):
+        assert ents[path_]["components"]["Scalars:scalars"].count(1) == n == 61, path_
+    np.testing.assert_allclose(np.ravel(ents["/series/angles/theta_h_deg"]["values"]["Scalars:scalars"]),
+                               np.degrees(traj[:, 0]))
+
+
+def test_hatch_fills_inside_the_polygon_only():
+    tri = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]])
+    seg = viewer.hatch_polygon(tri, 0.5)
+    assert len(seg) == 7
+    for (x0, y0), (x1, y1) in seg:
+        assert x0 == x1 and 0 <= y0 < y1 <= 4 - x0 + 1e-9
+        assert y1 - y0 == pytest.approx(4 - x0)
+    assert len(viewer.hatch_polygon(np.zeros((2, 2)), 0.5)) == 0
+
+
+def test_bad_inputs_name_the_problem(tmp_path):
+    with pytest.raises(ValueError, match="JointSpaceFrame.theta_h_rad"):
+        viewer.JointSpaceFrame(0.0, math.nan, 0.0, 1)
+    with pytest.raises(ValueError, match="JointSpaceFrame.phase"):
+        viewer.JointSpaceFrame(0.0, 0.0, 0.0, 7)
+    with pytest.raises(ValueError, match="SwingSeries.theta_h_rad: expected 3"):
+        viewer.SwingSeries(np.zeros(3), np.zeros(2), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+    rec = viewer.new_recording("test-bad")
+    with pytest.raises(ValueError, match="world_from_camera: expected a finite 4x4"):
+        viewer.log_camera(rec, np.eye(3))
+    with pytest.raises(ValueError, match="expected a .rrd file name"):
+        viewer.save(rec, tmp_path / "x.txt")
+    with pytest.raises(FileNotFoundError, match="recording not found"):
+        viewer.screenshot(tmp_path / "missing.rrd", tmp_path / "x.png")
+    with pytest.raises(view_cmd.CommandError, match="exactly one input"):
+        view_cmd.run(_parse(["--box", "0.08", "0.4", "--simulate"]))
+    with pytest.raises(view_cmd.CommandError, match="--box DISTANCE_M"):
+        view_cmd.run(_parse(["--box", "0.08", "3.0", "--save", str(tmp_path / "b.rrd")]))
+
+
+def test_cli_without_display_saves_and_says_how_to_open(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert view_cmd.run(_parse(["--box", "0.04", "0.3"])) == 0
+    out = capsys.readouterr().out
+    assert (tmp_path / view_cmd.DEFAULT_RRD).is_file()
+    assert f"rerun {view_cmd.DEFAULT_RRD}" in out and "no display" in out
+
+
+def _has_renderer() -> bool:
+    return viewer.has_display() or shutil.which("Xvfb") is not None
+
+
+@pytest.mark.skipif(not _has_renderer(), reason="no display and no Xvfb binary")
+def test_screenshot_is_not_blank(box_run, tmp_path):
+    import cv2
+
+    path, _, _ = box_run
+    png = viewer.screenshot(path, tmp_path / "shot.png", window_size="1200x700", max_width_px=1200)
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[1] == 1200
+    # The viewer's chrome is grey; logged data (turbo depth, orange strip, coloured lines) is not.
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    coloured = float(np.mean((hsv[..., 1] > 80) & (hsv[..., 2] > 80)))
+    assert coloured > 0.02, f"only {coloured:.3%} coloured pixels: the data did not render"
+    assert float(img.std()) > 10.0
