@@ -231,40 +231,85 @@ def elevation_profile(keypoints: np.ndarray, points_xz: np.ndarray | None = None
     kp = np.asarray(keypoints, dtype=np.float64)
     trans = _transitions(kp, config.step_m, config.rise_min_m)
     have_pts = points_xz is not None and len(points_xz) > 0
-    if have_pts:
-        p = np.asarray(points_xz)
-        px, pz = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
-    xs = []
+    if not have_pts:
+        xs = [_crossing_x(kp, i0, i1, 0.5 * (kp[i0, 1] + kp[i1, 1])) for i0, i1, _ in trans]
+        edges = [float(kp[0, 0])] + xs + [float(kp[-1, 0])]
+        bounds = [0] + [i1 for _, i1, _ in trans]
+        ends = [i0 for i0, _, _ in trans] + [len(kp) - 1]
+        plateaus = [(edges[k], edges[k + 1], float(kp[bounds[k]:ends[k] + 1, 1].mean())) for k in range(len(edges) - 1)]
+        return plateaus, [(x, s) for x, (_, _, s) in zip(xs, trans)]
+
+    p = np.asarray(points_xz)
+    px, pz = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
+    xs, signs = [], []
     for i0, i1, s in trans:
-        z_mid = 0.5 * (kp[i0, 1] + kp[i1, 1])
-        x = _crossing_x(kp, i0, i1, z_mid)
-        if have_pts:
-            lo, hi = kp[i0, 0] - config.window_m, kp[i1, 0] + config.window_m
+        lo, hi = kp[i0, 0] - config.window_m, kp[i1, 0] + config.window_m
+        # a run of key points may span several steps (12 centroids over a staircase): split it at
+        # the level parts the raw points show inside it
+        levels = [(lo, float(kp[i0, 1]))] + _inner_flats(px, pz, lo, hi, float(kp[i0, 1]), float(kp[i1, 1]), config)
+        levels.append((hi, float(kp[i1, 1])))
+        for k in range(len(levels) - 1):
+            (xa, za), (xb, zb) = levels[k], levels[k + 1]
+            z_mid = 0.5 * (za + zb)
+            w_lo = xa if k > 0 else lo
+            w_hi = xb + config.window_m if k + 1 < len(levels) - 1 else hi
             # the upper side of the change: for a rise the top is after it, for a drop before it
-            up = px[(px >= lo) & (px <= hi) & (pz > z_mid)]
+            sel = (px >= w_lo) & (px <= w_hi) & (pz > z_mid)
+            up = px[sel]
             if len(up):
                 q = config.face_quantile if s > 0 else 1.0 - config.face_quantile
                 x = float(np.quantile(up, q))
-        xs.append(x)
-    x_first = float(kp[0, 0]) if not have_pts else float(min(kp[0, 0], px.min()))
-    x_last = float(kp[-1, 0]) if not have_pts else float(max(kp[-1, 0], px.max()))
-    edges = [x_first] + xs + [x_last]
-    bounds = [0] + [i1 for _, i1, _ in trans]
-    ends = [i0 for i0, _, _ in trans] + [len(kp) - 1]
+            else:
+                x = _crossing_x(kp, i0, i1, z_mid)
+            xs.append(x)
+            signs.append(s)
+    edges = [float(min(kp[0, 0], px.min()))] + xs + [float(max(kp[-1, 0], px.max()))]
     plateaus = []
     for k in range(len(edges) - 1):
-        h = float(kp[bounds[k]:ends[k] + 1, 1].mean())
-        if have_pts:
-            a, b = edges[k], edges[k + 1]
-            if len(edges) == 2:
-                on = pz  # one plateau: every point
-            else:
-                pad = 0.001 if b - a > 0.004 else 0.0
-                on = pz[(px > a + pad) & (px < b - pad)]
-            if len(on):
-                h = float(np.median(on))
-        plateaus.append((edges[k], edges[k + 1], h))
-    return plateaus, [(x, s) for x, (_, _, s) in zip(xs, trans)]
+        a, b = edges[k], edges[k + 1]
+        if len(edges) == 2:
+            on = pz  # one plateau: every point
+        else:
+            pad = 0.001 if b - a > 0.004 else 0.0
+            on = pz[(px > a + pad) & (px < b - pad)]
+        if len(on):
+            h = float(np.median(on))
+        else:
+            h = float(kp[np.argmin(np.abs(kp[:, 0] - 0.5 * (a + b))), 1])
+        plateaus.append((a, b, h))
+    return plateaus, list(zip(xs, signs))
+
+
+def _inner_flats(px, pz, lo, hi, z_lo, z_hi, config: ExtractionConfig, bin_m: float = 0.005,
+                 min_length_m: float = 0.03):
+    """Level parts of the raw profile between x = lo and hi at heights strictly between z_lo and z_hi.
+
+    The profile is the mean z of the raw points in ``bin_m`` columns; a level part is a run of
+    occupied columns whose consecutive means differ by at most ``step_m``, at least
+    ``min_length_m`` long, and at least ``rise_min_m`` from both ends' levels.
+
+    Returns a list of (x_start_m, height_m), sorted by x.
+    """
+    sel = (px >= lo) & (px <= hi)
+    x, z = px[sel], pz[sel]
+    if len(x) < 10:
+        return []
+    ix = ((x - lo) * (1.0 / bin_m)).astype(np.intp)
+    n = int(ix.max()) + 1
+    cnt = np.bincount(ix, minlength=n)
+    occ = np.flatnonzero(cnt)
+    zc = np.bincount(ix, weights=z, minlength=n)[occ] / cnt[occ]
+    out = []
+    start = 0
+    for j in range(1, len(occ) + 1):
+        if j == len(occ) or abs(zc[j] - zc[j - 1]) > config.step_m or occ[j] - occ[j - 1] > 2:
+            length = (occ[j - 1] - occ[start] + 1) * bin_m
+            h = float(np.average(zc[start:j], weights=cnt[occ[start:j]]))
+            lo_z, hi_z = min(z_lo, z_hi), max(z_lo, z_hi)
+            if length >= min_length_m and h - lo_z >= config.rise_min_m and hi_z - h >= config.rise_min_m:
+                out.append((lo + occ[start] * bin_m, h))
+            start = j
+    return out
 
 
 def rises_from_profile(plateaus, transitions, toe_x_m: float) -> tuple:
