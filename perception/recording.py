@@ -32,6 +32,8 @@ import numpy as np
 
 from .camera import Intrinsics
 
+#: Playback is over once the frame callbacks have been quiet this long after "stopped" (seconds).
+QUIET_S = 0.002
 #: File suffixes the reader accepts.
 SUFFIXES = (".db3", ".bag")
 
@@ -427,14 +429,28 @@ def _read_recording(ctx, path, *, depth: bool = True, frames=None, timeout_s: fl
     pb.set_status_changed_callback(on_status)
     started = []
     try:
+        # Playback begins when the first sensor starts, and frames of a sensor not yet started are
+        # dropped: hold it paused until every sensor is started.
+        pb.pause()
         for s in sensors:
             profs = list(s.get_stream_profiles())
             if profs:
                 s.open(profs)
                 s.start(on_frame)
                 started.append(s)
+        pb.resume()
         if not done.wait(timeout_s):
             raise RecordingError(f"recording {path}: playback did not finish within {timeout_s:.0f} s")
+        # "stopped" can come while the sensors' frame queues still hold the last samples: wait
+        # until the callbacks have been quiet for QUIET_S before stopping the sensors
+        last = -1
+        while True:
+            with lock:
+                n = len(depth_frames) + len(accel) + len(gyro)
+            if n == last:
+                break
+            last = n
+            time.sleep(QUIET_S)
     finally:
         for s in started:
             try:
