@@ -97,7 +97,7 @@ class ControllerConfig:
     """
 
     dt_s: float = 0.001
-    k_max: float = 3.0
+    k_max: float = 2.5
     k1_max: float = 8.0
     theta_0_rad: float = math.radians(8.0)
     alpha_1: float = 0.02

@@ -51,6 +51,9 @@ BOX_WIDTH_M = 0.40
 #: Capture time before toe-off (late stance, camera looking down) and the pipeline's latency.
 CAPTURE_BEFORE_TOE_OFF_S = 0.15
 PERCEPTION_LATENCY_S = 0.04
+#: A landing with the knee flexed more than this would buckle under load: a failure. Stepping up
+#: onto a 16 cm box lands with the knee flexed, as in stair ascent (about 60 deg at contact).
+LANDING_KNEE_MAX_RAD = {"level": math.radians(35.0), "over": math.radians(35.0), "on": math.radians(65.0)}
 
 
 @dataclass(frozen=True)
@@ -424,7 +427,7 @@ def run_trial(spec: TrialSpec, controller="cooperative", perception: str = "gt",
     min_clear = math.inf
     peak_knee = 0.0
     prev_pts = None
-    prev_knee_cmd = k0
+    knee_at_contact = 0.0
     t = user.time_s
     while t < max_time_s:
         t = user.time_s
@@ -465,7 +468,7 @@ def run_trial(spec: TrialSpec, controller="cooperative", perception: str = "gt",
         if contact is not None:
             if cmd.mode == STANCE or t - contact[1] > 0.1:
                 break
-            user.advance(*_foot(user, knee, ankle, geometry)[:2])
+            user.advance(*_foot(user, knee, ankle, geometry)[:2], knee.angle_rad)
             continue
         if not swing and cmd.mode == SWING:
             swing = True
@@ -486,6 +489,7 @@ def run_trial(spec: TrialSpec, controller="cooperative", perception: str = "gt",
                         and hit == [0]
                     if from_above and lifted:
                         contact = ("top", t)
+                        knee_at_contact = knee.angle_rad
                         user.contact()
                     else:
                         cause = ("foot" if hit[0] == 0 else "shank") + "_hit_obstacle"
@@ -501,6 +505,7 @@ def run_trial(spec: TrialSpec, controller="cooperative", perception: str = "gt",
                 if low <= 0.0 and not (x0 <= low_x <= x1):
                     if lifted:
                         contact = ("ground", t)
+                        knee_at_contact = knee.angle_rad
                         user.contact()
                     elif low < -0.005:
                         cause = "toe_scuff"
@@ -508,7 +513,9 @@ def run_trial(spec: TrialSpec, controller="cooperative", perception: str = "gt",
             if box is None and lifted and not user.landing and contact is None:
                 min_clear = min(min_clear, toe[1])
         prev_pts = pts
-        user.advance(toe, heel)
+        user.advance(toe, heel, knee.angle_rad)
+    if cause is None and contact is not None and knee_at_contact > LANDING_KNEE_MAX_RAD[spec.task]:
+        cause = "flexed_knee_landing"
     swing_time = (contact[1] - t_toe_off) if (contact is not None and t_toe_off is not None) else 0.0
     if cause is None:
         if contact is None:

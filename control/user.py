@@ -46,6 +46,9 @@ _HIPY = _STRIDE[:, 5]
 WINTER_SWING_S = float(_T[_I_HC])
 #: Paper's mean level-walking swing time at 0.7 m/s (Fig. 5).
 PAPER_LEVEL_SWING_S = 0.61
+THIGH_SCALE = 1.2
+#: The user lands once the shank leans back from vertical by at most this (felt through the socket).
+SHANK_BACK_MAX_RAD = math.radians(8.0)
 _HIP_SPEED = np.gradient(_HIPX, _STRIDE[:, 0])
 _MEAN_HIP_SPEED = float((_HIPX[_I_HC] - _HIPX[_I_TO]) / WINTER_SWING_S)
 
@@ -59,28 +62,27 @@ class UserParams:
     task : str
         "level", "over" (step over the obstacle) or "on" (step onto it).
     swing_time_scale : float
-        Winter's time stretched by this factor (1.58 gives the paper's 0.61 s level swing).
+        Winter's time stretched by this factor (about 1.58 gives the paper's 0.61 s level swing).
     belt_speed_m_s : float
-        Treadmill speed; the mean hip progression during a nominal swing.
+        Treadmill speed: the mean hip progression during a nominal swing.
     thigh_scale : float
-        Scale of Winter's thigh excursion.
+        Scale of Winter's thigh excursion from its toe-off value (see ``THIGH_SCALE``).
     hip_height_offset_m : float
-        Offset of the hip height (trial to trial).
+        Offset of the hip height (trial to trial), blended in over the first 0.2 s of swing.
+    hip_hike_m, hike_onset_s : float
+        Hip raised by this much from ``hike_onset_s`` on, over 0.2 s (obstacle crossing).
+    hold_angle_rad : float
+        Obstacles: once the thigh reaches this angle the user slows its flexion to ``hold_creep_rad_s``
+        and carries the flexed leg forward with the pelvis (``crossing_gain``) until the toe passes
+        ``hold_release_x_m``; inf: no hold.
+    flex_peak_rad, flex_rate_rad_s : float
+        After the release the thigh flexes towards this angle at up to this rate.
     progression_gain : float
-        Hip forward speed factor after the first 300 ms (< 1 onto, > 1 over).
-    extra_flexion_rad : float
-        Extra thigh flexion added after the first 300 ms (obstacle crossing).
-    hip_hike_m : float
-        Hip raised from ``hike_onset_s`` on (over 0.2 s; obstacle crossing, "hip hiking").
-    thigh_hold_rad : float
-        If > 0: after the first 300 ms the thigh flexes no further than this until the heel passes
-        ``hold_release_x_m`` (the user carries the flexed leg over the obstacle with the hip).
+        Hip forward speed factor from the hold (or 0.3 s) on: < 1 to step onto, > 1 to step over.
     landing_target : tuple (x_min_m, x_max_m)
-        Where the user wants the heel (x_min) and toe (x_max) when lowering the hip.
-    lower_speed_m_s : float
-        Hip lowering speed when landing.
-    extend_speed_rad_s : float
-        Thigh extension speed when landing.
+        The user lowers the hip once the heel is beyond x_min and the toe before x_max.
+    lower_speed_m_s, extend_speed_rad_s : float
+        Hip lowering and thigh extension speeds when landing.
     max_swing_s : float
         The user lands by then whatever the foot's position.
     """
@@ -88,29 +90,31 @@ class UserParams:
     task: str = "level"
     swing_time_scale: float = PAPER_LEVEL_SWING_S / WINTER_SWING_S
     belt_speed_m_s: float = 0.7
-    thigh_scale: float = 1.0
+    thigh_scale: float = THIGH_SCALE
     hip_height_offset_m: float = 0.0
-    progression_gain: float = 1.0
-    extra_flexion_rad: float = 0.0
     hip_hike_m: float = 0.0
+    hike_onset_s: float = 0.05
+    hold_angle_rad: float = math.inf
+    hold_creep_rad_s: float = 0.15
+    hold_release_x_m: float = -math.inf
+    flex_peak_rad: float = math.radians(40.0)
+    flex_rate_rad_s: float = 2.0
+    progression_gain: float = 1.0
     landing_target: tuple = (-math.inf, math.inf)
     lower_speed_m_s: float = 0.25
     extend_speed_rad_s: float = 0.4
     max_swing_s: float = 1.3
-    intent_onset_s: float = 0.3
-    hike_onset_s: float = 0.05
-    thigh_hold_rad: float = 0.0
-    hold_release_x_m: float = -math.inf
 
     def __post_init__(self):
         if self.task not in TASKS:
             raise ValueError(f"UserParams.task: expected one of {TASKS}, got {self.task!r}")
         for name in ("swing_time_scale", "belt_speed_m_s", "thigh_scale", "progression_gain", "lower_speed_m_s",
-                     "max_swing_s", "intent_onset_s"):
+                     "max_swing_s", "flex_rate_rad_s", "hold_angle_rad"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"UserParams.{name}: expected a finite number > 0, got {v!r}")
-        for name in ("hip_height_offset_m", "extra_flexion_rad", "hip_hike_m", "extend_speed_rad_s"):
+            if not (v > 0 and (math.isfinite(v) or name == "hold_angle_rad")):
+                raise ValueError(f"UserParams.{name}: expected a number > 0, got {v!r}")
+        for name in ("hip_height_offset_m", "hip_hike_m", "extend_speed_rad_s", "hike_onset_s", "hold_creep_rad_s",
+                     "flex_peak_rad"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"UserParams.{name}: expected a finite number, got {getattr(self, name)!r}")
         lo, hi = self.landing_target
@@ -122,7 +126,10 @@ def sample_params(task: str, rng: np.random.Generator, box=None) -> UserParams:
     """Draw a user for one trial: variability around the task's intent.
 
     ``box`` is the obstacle (``perception.scene.Box``) for "over" and "on": the landing target
-    is beyond its back face (over) or on its top (on).
+    is beyond its back face (over) or on its top (on). The higher the obstacle, the lower the
+    thigh angle at which the user slows the flexion while the foot crosses (the toe of a foot
+    perpendicular to a flexed shank points down, so it is highest at small hip angles), the more
+    the hip is hiked, and the more the thigh flexes once the foot is across.
 
     Examples
     --------
@@ -136,7 +143,7 @@ def sample_params(task: str, rng: np.random.Generator, box=None) -> UserParams:
     p = replace(base,
                 task=task,
                 swing_time_scale=base.swing_time_scale * float(np.clip(rng.normal(1.0, 0.04), 0.9, 1.1)),
-                thigh_scale=float(np.clip(rng.normal(1.0, 0.05), 0.85, 1.15)),
+                thigh_scale=float(np.clip(rng.normal(THIGH_SCALE, 0.05), THIGH_SCALE - 0.15, THIGH_SCALE + 0.15)),
                 hip_height_offset_m=float(np.clip(rng.normal(0.0, 0.008), -0.02, 0.02)),
                 lower_speed_m_s=float(np.clip(rng.normal(0.25, 0.03), 0.18, 0.32)),
                 extend_speed_rad_s=float(np.clip(rng.normal(0.4, 0.05), 0.25, 0.55)))
@@ -144,20 +151,20 @@ def sample_params(task: str, rng: np.random.Generator, box=None) -> UserParams:
         return p
     if box is None:
         raise ValueError(f"sample_params: task {task!r} needs the obstacle box")
-    h = box.z_max_m
-    hike = float(rng.uniform(0.6, 1.0)) * 0.04 * min(1.0, h / 0.16)
-    hold = 0.0
+    h = min(box.z_max_m, 0.16)
+    frac = h / 0.16
+    hold = math.radians(32.0 - 20.0 * frac + float(rng.uniform(-2.0, 2.0)))
+    common = dict(hip_hike_m=float(rng.uniform(0.6, 1.0)) * 0.04 * frac, hold_angle_rad=hold,
+                  hold_creep_rad_s=float(rng.uniform(0.1, 0.2)),
+                  flex_peak_rad=math.radians(36.0 + 16.0 * frac + float(rng.uniform(0.0, 4.0))),
+                  flex_rate_rad_s=float(rng.uniform(1.8, 2.5)))
     if task == "over":
         margin = float(rng.uniform(0.04, 0.10))
-        return replace(p, progression_gain=float(rng.uniform(1.15, 1.35)),
-                       extra_flexion_rad=math.radians(float(rng.uniform(0.0, 5.0))),
-                       hip_hike_m=hike, thigh_hold_rad=hold, hold_release_x_m=box.x_max_m,
-                       landing_target=(box.x_max_m + margin, math.inf), max_swing_s=1.4)
+        return replace(p, progression_gain=float(rng.uniform(1.05, 1.2)), hold_release_x_m=box.x_max_m + 0.02,
+                       landing_target=(box.x_max_m + margin, math.inf), max_swing_s=1.5, **common)
     margin = float(rng.uniform(0.03, 0.06))
-    return replace(p, progression_gain=float(rng.uniform(0.80, 0.90)),
-                   extra_flexion_rad=math.radians(float(rng.uniform(0.0, 5.0))),
-                   hip_hike_m=hike, thigh_hold_rad=hold, hold_release_x_m=box.x_min_m + margin,
-                   landing_target=(box.x_min_m + margin, box.x_max_m - 0.02), max_swing_s=1.2)
+    return replace(p, progression_gain=float(rng.uniform(0.80, 0.90)), hold_release_x_m=box.x_min_m + 0.12,
+                   landing_target=(box.x_min_m + margin, box.x_max_m - 0.02), max_swing_s=1.3, **common)
 
 
 def _smoothstep(s: float) -> float:
@@ -168,24 +175,22 @@ def _smoothstep(s: float) -> float:
 class SimulatedUser:
     """The user's hip (angle, velocity, position) and the prosthesis load over one trial.
 
-    Time 0 is toe-off; negative times are late stance (from Winter's frame 55 on). Call
-    :meth:`advance` once per simulation tick with the foot's current points so that the user can
-    decide to land; :meth:`contact` tells it the foot touched down.
+    Time 0 is toe-off; negative times are late stance (Winter's stance motion with the toe pivoting
+    on the ground). Call :meth:`advance` once per simulation tick with the foot's current points
+    (the user sees the foot); :meth:`contact` tells it the foot touched down.
 
-    Parameters
-    ----------
-    params : UserParams
-    geometry : LegGeometry
-    dt_s : float
-        Simulation tick.
+    The swing is a small state machine: "nominal" (Winter's thigh), for obstacles "hold" (slow
+    flexion while the foot crosses, carried by the pelvis) and "flex" (flexion towards
+    ``flex_peak_rad``), then "land" (thigh extends, hip lowers) until contact.
 
     Examples
     --------
     >>> u = SimulatedUser(UserParams())
     >>> u.time_s < 0, round(u.hip_angle_rad, 2) < 0
     (True, True)
-    >>> u.start_swing_time_s
-    0.0
+    >>> while u.time_s < 0.2: u.advance((0.0, 0.05), (0.0, 0.2))
+    >>> u.state, bool(u.hip_velocity_rad_s > 0)
+    ('nominal', True)
     """
 
     def __init__(self, params: UserParams = UserParams(), geometry: LegGeometry = LegGeometry(), dt_s: float = 0.001,
@@ -193,30 +198,28 @@ class SimulatedUser:
         self.p = params
         self.g = geometry
         self.dt_s = float(dt_s)
-        self.start_swing_time_s = 0.0
         s = params.swing_time_scale
         self._t_knots = _T * s
         th0 = _THIGH[_I_TO]
         self._thigh = th0 + (_THIGH - th0) * params.thigh_scale
-        # Hip height: put the prosthesis toe on the ground at toe-off (Winter's toe-off joint angles).
+        # Hip height at toe-off: the prosthesis toe on the ground with Winter's toe-off joint angles.
         chain = stance_chain(float(self._thigh[_I_TO]), float(_KNEE[_I_TO]), float(_ANKLE[_I_TO]), (0.0, 0.0), geometry)
         self.toe_off_hip_xz = (float(chain.hip[0]), float(chain.hip[1]))
-        # Winter's hip height changes, scaled by leg length (Winter's subject: about 0.86 m hip height).
+        # Winter's hip height changes in swing, scaled by leg length (Winter's subject: about 0.86 m).
         self._hipz = self.toe_off_hip_xz[1] + (_HIPY - _HIPY[_I_TO]) * (geometry.leg_length_m / 0.86)
+        self._i_zpeak = int(np.argmax(self._hipz[_I_TO:_I_HC + 1])) + _I_TO
         self._speed = _HIP_SPEED / _MEAN_HIP_SPEED * params.belt_speed_m_s
         self.time_s = -min(stance_s, float(-self._t_knots[0]))
         self.hip_angle_rad = float(np.interp(self.time_s, self._t_knots, self._thigh))
         self.hip_velocity_rad_s = 0.0
         self.hip_x_m, self.hip_z_m = self._stance_hip(self.time_s)
+        self.state = "stance"
         self.landing = False
         self.landing_start_s = None
         self.contact_s = None
-        self._z_drop = 0.0
-        self._th_drop = 0.0
-        self._th_prev = self.hip_angle_rad
-        self._hike = 0.0
-        self._released = False
-        self._th_at_onset = -math.inf
+        self.hold_start_s = None
+        self._z_ref = 0.0
+        self._th_ref = 0.0
 
     def _stance_hip(self, t: float) -> tuple:
         # Late stance: the toe pivots on the ground at the origin; the hip sits on the stance chain.
@@ -231,7 +234,7 @@ class SimulatedUser:
 
     @property
     def grf_n(self) -> float:
-        """Prosthesis load: body weight share falling to 0 at toe-off; after contact rising in 30 ms."""
+        """Prosthesis load (N): body weight share falling to 0 at toe-off; after contact rising within 30 ms."""
         bw = 700.0
         if self.contact_s is not None:
             return bw * min(1.0, (self.time_s - self.contact_s) / 0.03 + 0.2)
@@ -239,62 +242,80 @@ class SimulatedUser:
             return bw * min(1.0, -self.time_s / 0.12)
         return 0.0
 
-    def advance(self, toe_xz, heel_xz) -> None:
-        """Move one tick. ``toe_xz``, ``heel_xz``: the prosthesis foot now (the user sees it)."""
+    def _hip_z(self, t: float) -> float:
+        # Winter's rise, held at its peak until the user decides to land; offset and hike blended in.
+        tt = min(t, float(self._t_knots[self._i_zpeak]))
+        z = float(np.interp(tt, self._t_knots, self._hipz))
+        z += self.p.hip_height_offset_m * _smoothstep(t / 0.2)
+        return z + self.p.hip_hike_m * _smoothstep((t - self.p.hike_onset_s) / 0.2)
+
+    def advance(self, toe_xz, heel_xz, knee_rad: float | None = None) -> None:
+        """Move one tick.
+
+        ``toe_xz``, ``heel_xz``: the prosthesis foot now, (x, z) in O (the user sees it);
+        ``knee_rad``: the prosthesis knee (the user feels whether the shank has swung forward;
+        None: not felt, the user then goes by the foot only).
+        """
         p = self.p
-        t = self.time_s + self.dt_s
+        dt = self.dt_s
+        t = self.time_s + dt
         self.time_s = t
         if t <= 0.0:
             th = float(np.interp(t, self._t_knots, self._thigh))
             self.hip_x_m, self.hip_z_m = self._stance_hip(t)
-        else:
-            ramp = _smoothstep((t - p.intent_onset_s) / 0.15)
-            t_w = min(t, self._t_knots[-1])
-            # Past Winter's heel contact the user holds the end-of-swing posture until landing.
-            th = float(np.interp(t_w, self._t_knots, self._thigh)) + p.extra_flexion_rad * ramp
-            if p.thigh_hold_rad > 0.0:
-                if not self._released and heel_xz[0] > p.hold_release_x_m:
-                    self._released = True
-                cap = max(p.thigh_hold_rad, self._th_at_onset) if t >= p.intent_onset_s else math.inf
-                if not self._released:
-                    th = min(th, cap)
-                elif th > self.hip_angle_rad:
-                    # Resume the nominal flexion at a limited rate once released.
-                    th = min(th, self.hip_angle_rad + 1.5 * self.dt_s)
-            if t < p.intent_onset_s:
-                self._th_at_onset = th
-            speed = float(np.interp(t_w, self._t_knots, self._speed)) * (1.0 + (p.progression_gain - 1.0) * ramp)
-            self.hip_x_m += speed * self.dt_s
-            if not self.landing:
-                lo, hi = p.landing_target
-                over_target = heel_xz[0] >= lo and toe_xz[0] <= hi
-                # Winter's hip starts to descend at about 60 % of swing; the user lands once the foot is
-                # where they want it (and not before that point of the swing), or at the latest by max_swing_s.
+            self.hip_velocity_rad_s = (th - self.hip_angle_rad) / dt
+            self.hip_angle_rad = th
+            return
+        if self.state == "stance":
+            self.state = "nominal"
+        t_w = min(t, float(self._t_knots[-1]))
+        th_nominal = float(np.interp(t_w, self._t_knots, self._thigh))
+        th_prev = self.hip_angle_rad
+        gain = 1.0
+        if self.state == "nominal":
+            th = th_nominal
+            if th >= p.hold_angle_rad:
+                self.state, self.hold_start_s = "hold", t
+                th = p.hold_angle_rad
+            if p.task != "level" or t >= 0.3:
+                gain = p.progression_gain if self.state == "hold" or p.task == "on" and t >= 0.3 else 1.0
+        elif self.state == "hold":
+            th = th_prev + p.hold_creep_rad_s * dt
+            gain = p.progression_gain
+            if toe_xz[0] > p.hold_release_x_m:
+                self.state = "flex"
+        elif self.state == "flex":
+            room = p.flex_peak_rad - th_prev
+            # Towards the peak, then on slowly (up to 10 deg more) while the shank has not swung forward.
+            th = th_prev + max(min(p.flex_rate_rad_s * dt, room * 20.0 * dt),
+                               0.2 * dt if th_prev < p.flex_peak_rad + math.radians(10.0) else 0.0)
+            gain = p.progression_gain
+        else:  # land
+            th = self._th_ref - p.extend_speed_rad_s * (t - self.landing_start_s)
+            gain = p.progression_gain if p.task != "level" else 1.0
+        speed = float(np.interp(t_w, self._t_knots, self._speed)) * gain
+        self.hip_x_m += speed * dt
+        if not self.landing:
+            lo, hi = p.landing_target
+            over_target = heel_xz[0] >= lo and toe_xz[0] <= hi
+            if p.task == "level":
                 ready = t >= 0.6 * self._t_knots[_I_HC]
-                if (ready and over_target) or t >= p.max_swing_s:
-                    self.landing = True
-                    self.landing_start_s = t
-                    self._z_ref = self._hip_z_nominal(t) + p.hip_hike_m * self._hike_ramp(t)
-                    self._th_ref = th
-            if self.landing:
-                dtl = t - self.landing_start_s
-                self.hip_z_m = self._z_ref - p.lower_speed_m_s * dtl
-                th = self._th_ref - p.extend_speed_rad_s * dtl
             else:
-                # Hold the peak hip height while waiting to land (no descent before the landing decision).
-                self.hip_z_m = self._hip_z_nominal(t) + p.hip_hike_m * self._hike_ramp(t)
-        self.hip_velocity_rad_s = (th - self.hip_angle_rad) / self.dt_s
+                ready = self.state == "flex" and th >= p.flex_peak_rad - math.radians(3.0)
+            # Land only once the shank points down or forward (knee no longer flexed behind the thigh).
+            if knee_rad is not None and th - knee_rad < -SHANK_BACK_MAX_RAD:
+                ready = False
+            if (ready and over_target) or t >= p.max_swing_s:
+                self.landing, self.state = True, "land"
+                self.landing_start_s = t
+                self._z_ref = self._hip_z(t)
+                self._th_ref = th
+        if self.landing:
+            self.hip_z_m = self._z_ref - p.lower_speed_m_s * (t - self.landing_start_s)
+        else:
+            self.hip_z_m = self._hip_z(t)
+        self.hip_velocity_rad_s = (th - th_prev) / dt
         self.hip_angle_rad = th
-
-    def _hike_ramp(self, t: float) -> float:
-        return _smoothstep((t - self.p.hike_onset_s) / 0.2)
-
-    def _hip_z_nominal(self, t: float) -> float:
-        i_peak = int(np.argmax(self._hipz[_I_TO:_I_HC + 1])) + _I_TO
-        off = self.p.hip_height_offset_m * _smoothstep(t / 0.2)
-        if t >= self._t_knots[i_peak]:
-            return float(self._hipz[i_peak]) + off
-        return float(np.interp(t, self._t_knots, self._hipz)) + off
 
     def contact(self) -> None:
         """The foot touched down now: the load rises from here."""
