@@ -169,6 +169,13 @@ class _LatestSlot:
             self._cv.notify_all()
             return f
 
+    def discard(self) -> bool:
+        """Drop the waiting frame, if any (True if there was one)."""
+        with self._cv:
+            had, self._frame = self._frame is not None, None
+            self._cv.notify_all()
+            return had
+
     def wake(self):
         with self._cv:
             self._cv.notify_all()
@@ -289,6 +296,7 @@ class _RealSenseSource(_SourceBase):
 
     def __init__(self, blocking: bool = False, imu: bool = True):
         super().__init__(blocking)
+        self._last_put_s = time.perf_counter()
         self.want_imu = imu
         self._opened = []
         self.intrinsics = None
@@ -346,6 +354,7 @@ class _RealSenseSource(_SourceBase):
             self.stats.last_error = str(e)
             return
         self._slot.put(frame)
+        self._last_put_s = time.perf_counter()
 
 
 def legstates_path(recording) -> Path:
@@ -419,6 +428,7 @@ class PlaybackSource(_RealSenseSource):
         self.speed = float(speed)
         self._t0 = None
         self._device = None
+        self._last_put_s = time.perf_counter()
 
     def _pace(self, timestamp_s: float) -> None:
         if not self.real_time:
@@ -473,6 +483,20 @@ class PlaybackSource(_RealSenseSource):
         elif status == rs.playback_status.stopped and self._started_playing.is_set():
             self.stats.eof = True
             self._slot.wake()
+
+    def _done(self) -> bool:
+        if self.stats.eof:
+            return True
+        # The status callback is the normal end; polling the status as well covers a missed callback.
+        try:
+            import pyrealsense2 as rs
+
+            if (self._started_playing.is_set() and self._playback.current_status() == rs.playback_status.stopped
+                    and time.perf_counter() - self._last_put_s > 0.5):
+                self.stats.eof = True
+        except RuntimeError:
+            pass
+        return self.stats.eof
 
     def duration_s(self) -> float:
         return self._playback.get_duration().total_seconds() if self._device is not None else math.nan
@@ -715,3 +739,143 @@ def exact_renderer(scene, intrinsics: Intrinsics, noise_sigma_at_1m_m: float = 0
         return d
 
     return render
+
+
+# --------------------------------------------------------------------------------------- synthetic sessions
+#: Distance between the toe-off points of consecutive steps of a synthetic course (world x, metres):
+#: far enough that a step's camera never sees the next step's obstacle.
+COURSE_SPACING_M = 5.0
+
+
+@dataclass(frozen=True)
+class CourseStep:
+    """One step of a synthetic course (labelled synthetic): the obstacles around ``origin_x_m``.
+
+    ``origin_x_m`` is where the prosthesis toe stands in late stance (world x); ``boxes`` are
+    :class:`perception.scene.Box` in the world frame; ``task`` names what the user does there.
+    """
+
+    index: int
+    origin_x_m: float
+    task: str
+    boxes: tuple = ()
+
+
+def write_course(path, steps) -> Path:
+    """Write a course as JSON: the world ``stepsight controller`` simulates and ``stream --synthetic`` renders.
+
+    Format: ``{"synthetic": true, "steps": [{"index", "origin_x_m", "task", "boxes": [[x_min_m,
+    x_max_m, y_min_m, y_max_m, z_max_m, z_min_m], ...]}, ...]}`` (world frame, metres).
+    """
+    path = Path(path)
+    doc = {"synthetic": True, "steps": [
+        {"index": int(s.index), "origin_x_m": float(s.origin_x_m), "task": str(s.task),
+         "boxes": [[b.x_min_m, b.x_max_m, b.y_min_m, b.y_max_m, b.z_max_m, b.z_min_m] for b in s.boxes]}
+        for s in steps]}
+    path.write_text(json.dumps(doc, indent=1))
+    return path
+
+
+def load_course(path) -> tuple:
+    """Read a course written by :func:`write_course`; errors name the file and the step.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from perception.scene import Box
+    >>> p = os.path.join(tempfile.mkdtemp(), "c.json")
+    >>> _ = write_course(p, [CourseStep(0, 0.0, "over", (Box.on_ground(0.4, 0.12, 0.4, 0.08),))])
+    >>> load_course(p)[0].boxes[0].z_max_m
+    0.08
+    """
+    from .scene import Box
+
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"course file not found: {path} (write one with stepsight controller --course)") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"course file {path}: not valid JSON ({e})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("steps"), list):
+        raise ValueError(f"course file {path}: expected an object with a 'steps' list")
+    out = []
+    for i, st in enumerate(doc["steps"]):
+        try:
+            boxes = tuple(Box(*[float(v) for v in b]) for b in st.get("boxes", []))
+            out.append(CourseStep(int(st["index"]), float(st["origin_x_m"]), str(st.get("task", "")), boxes))
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"course file {path}: step {i}: {e}") from None
+    return tuple(out)
+
+
+def course_scene(course, toe_x_m: float, reach_m: float = 4.0):
+    """The scene near the toe: the ground plus the course's boxes within ``reach_m`` of it."""
+    from .scene import Scene
+
+    boxes = [b for step in course for b in step.boxes
+             if b.x_max_m > toe_x_m - 1.0 and b.x_min_m < toe_x_m + reach_m]
+    return Scene(tuple(boxes))
+
+
+def d435_renderer(course, intrinsics: Intrinsics, seed: int = 0, noise=None):
+    """A ``render_fn`` for :class:`SyntheticSource`: ray cast the course near the camera, D435 noise on top."""
+    from .camera import pixel_rays
+    from .scene import raycast_depth
+    from .simulator import D435Noise, apply_d435_noise
+
+    rays = pixel_rays(intrinsics)
+    rng = np.random.default_rng(seed)
+    noise = D435Noise() if noise is None else noise
+
+    def render(world_from_camera, timestamp_s):
+        scene = course_scene(course, float(world_from_camera[0, 3]))
+        exact = raycast_depth(scene, intrinsics, world_from_camera, rays=rays)
+        return apply_d435_noise(exact, intrinsics, noise, rng).astype(np.float64) * intrinsics.depth_units_m
+
+    return render
+
+
+def write_synthetic_recording(path, preset: str = "paper", seed: int = 0, n_steps: int = 10, fps: int = 90,
+                              intrinsics: Intrinsics | None = None, gap_s: float = 0.4) -> Path:
+    """Write a synthetic late-stance session (labelled synthetic) as a RealSense recording plus its sidecar.
+
+    Each step is :func:`perception.simulator.simulate_trial` of a drawn scenario: every frame of its
+    late-stance stretch at ``fps`` with D435i IMU samples; steps follow each other on one device
+    clock, ``gap_s`` apart (the swing, when the camera is not used and nothing is recorded). The
+    sidecar ``FILE.legstates.jsonl`` holds the measured leg state of every frame (stance) and a
+    swing state at each toe-off. Returns the recording's path.
+    """
+    from .camera import pixel_rays
+    from .recording import write_recording
+    from .simulator import draw_scenario, simulate_trial
+
+    intr = intrinsics or Intrinsics.d435_default()
+    rng = np.random.default_rng(seed)
+    rays = pixel_rays(intr)
+    frames, accel, gyro, states = [], [], [], []
+    t = 10.0
+    for _ in range(n_steps):
+        sc = draw_scenario(preset, rng)
+        n = max(1, int(sc.motion.duration_s * fps))
+        trial = simulate_trial(sc, rng, n_frames=n, fps=fps, intrinsics=intr, rays=rays)
+        shift = t - trial.frames[0].timestamp_s
+        for f in trial.frames:
+            frames.append((f.timestamp_s + shift, f.depth_counts))
+            states.append(_replace_ts(f.leg_measured, f.timestamp_s + shift))
+        accel += [(ts + shift, v) for ts, v in trial.accel if ts + shift > (accel[-1][0] if accel else -1)]
+        gyro += [(ts + shift, v) for ts, v in trial.gyro if ts + shift > (gyro[-1][0] if gyro else -1)]
+        t_off = frames[-1][0] + 1.0 / fps
+        last = states[-1]
+        states.append(LegState(t_off, False, last.thigh_pitch_rad, last.thigh_roll_rad, last.knee_rad,
+                               last.ankle_rad, 0.0, last.toe_x_m, last.toe_z_m, last.foot_y_m))
+        t = t_off + gap_s
+    path = write_recording(path, intr, frames, accel, gyro, fps=fps, overwrite=True)
+    write_legstates(legstates_path(path), states)
+    return Path(path)
+
+
+def _replace_ts(state: LegState, timestamp_s: float) -> LegState:
+    from dataclasses import replace
+
+    return replace(state, timestamp_s=float(timestamp_s))
