@@ -163,7 +163,7 @@ def sample_params(task: str, rng: np.random.Generator, box=None) -> UserParams:
         return replace(p, progression_gain=float(rng.uniform(1.05, 1.2)), hold_release_x_m=box.x_max_m + 0.02,
                        landing_target=(box.x_max_m + margin, math.inf), max_swing_s=1.5, **common)
     margin = float(rng.uniform(0.03, 0.06))
-    return replace(p, progression_gain=float(rng.uniform(0.80, 0.90)), hold_release_x_m=box.x_min_m + 0.12,
+    return replace(p, progression_gain=float(rng.uniform(0.80, 0.90)), hold_release_x_m=box.x_min_m + margin + 0.10,
                    landing_target=(box.x_min_m + margin, box.x_max_m - 0.02), max_swing_s=1.3, **common)
 
 
@@ -207,6 +207,7 @@ class SimulatedUser:
         self.toe_off_hip_xz = (float(chain.hip[0]), float(chain.hip[1]))
         # Winter's hip height changes in swing, scaled by leg length (Winter's subject: about 0.86 m).
         self._hipz = self.toe_off_hip_xz[1] + (_HIPY - _HIPY[_I_TO]) * (geometry.leg_length_m / 0.86)
+        self._thigh_peak = float(np.max(self._thigh))
         self._i_zpeak = int(np.argmax(self._hipz[_I_TO:_I_HC + 1])) + _I_TO
         self._speed = _HIP_SPEED / _MEAN_HIP_SPEED * params.belt_speed_m_s
         self.time_s = -min(stance_s, float(-self._t_knots[0]))
@@ -274,6 +275,11 @@ class SimulatedUser:
         gain = 1.0
         if self.state == "nominal":
             th = th_nominal
+            # A prosthesis knee still flexed behind the thigh late in swing: the user flexes the hip on
+            # (up to 15 deg past the nominal peak) to swing the shank forward, as amputees do.
+            if (p.task == "level" and knee_rad is not None and t >= 0.5 * self._t_knots[_I_HC]
+                    and th_prev - knee_rad < -SHANK_BACK_MAX_RAD and th_prev < self._thigh_peak + math.radians(15.0)):
+                th = max(th, th_prev + 0.8 * dt)
             if th >= p.hold_angle_rad:
                 self.state, self.hold_start_s = "hold", t
                 th = p.hold_angle_rad
