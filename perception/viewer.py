@@ -165,7 +165,7 @@ class SwingSeries:
 
 
 # ------------------------------------------------------------------------------------ blueprint
-def blueprint(*, sagittal_bounds_m=(-0.32, 1.45, -0.14, 0.42), joint_bounds_deg=(-36.0, 44.0, -6.0, 104.0),
+def blueprint(*, sagittal_bounds_m=(-0.32, 1.45, -0.14, 0.42), joint_bounds_deg=(-36.0, 44.0, -6.0, 114.0),
               timeline: str = TIMELINE_TIME) -> rrb.Blueprint:
     """The viewer's one blueprint: 3D over the sagittal map, joint space, time series, side by side.
 
@@ -269,7 +269,7 @@ def log_static(rec: rr.RecordingStream, intrinsics: Intrinsics | None = None, *,
     rec.log("joint/axes/grid", grid, static=True)
     rec.log("joint/axes/ticks", ticks, static=True)
     legend = [PHASE_NAMES[k] for k in (1, 2, 3, 4)]
-    rec.log("joint/legend", rr.Points2D([[-26.0 + 21.0 * (i % 2) * 1.6, -101.0 + 6.0 * (i // 2)] for i in range(4)],
+    rec.log("joint/legend", rr.Points2D([[-26.0 + 33.6 * (i % 2), -111.0 + 6.0 * (i // 2)] for i in range(4)],
                                         colors=[PHASE_COLORS[k] for k in (1, 2, 3, 4)], radii=_UI(5.0),
                                         labels=legend, show_labels=True), static=True)
     rec.log("joint/limits", rr.LineStrips2D([[[-30.0, -85.0], [40.0, -85.0]]], colors=[(255, 80, 80)],
@@ -674,7 +674,10 @@ class _Xvfb:
             raise FileNotFoundError("screenshot: no display and no Xvfb binary (install the 'xvfb' package)")
         r, w = os.pipe()
         w_, h_ = self.size.split("x")
-        self.proc = subprocess.Popen([exe, "-displayfd", str(w), "-screen", "0", f"{int(w_) + 64}x{int(h_) + 64}x24",
+        # The screen is over twice the window (placed at the top left, rendered at scale 2)
+        # so that the pointer, which starts at the screen's centre, lies outside the viewer and
+        # no hover tooltip ends up in the picture.
+        self.proc = subprocess.Popen([exe, "-displayfd", str(w), "-screen", "0", f"{4 * int(w_) + 200}x{4 * int(h_) + 200}x24",
                                       "-nolisten", "tcp"], pass_fds=(w,), stdout=subprocess.DEVNULL,
                                      stderr=subprocess.DEVNULL)
         os.close(w)

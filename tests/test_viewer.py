@@ -182,3 +182,56 @@ def test_screenshot_is_not_blank(box_run, tmp_path):
     coloured = float(np.mean((hsv[..., 1] > 80) & (hsv[..., 2] > 80)))
     assert coloured > 0.02, f"only {coloured:.3%} coloured pixels: the data did not render"
     assert float(img.std()) > 10.0
+
+
+@pytest.fixture(scope="module")
+def dataset_run(tmp_path_factory):
+    """A two-sample synthetic dataset (one .db3 recording) viewed through the CLI path."""
+    from perception.dataset import make_dataset
+
+    d = tmp_path_factory.mktemp("view_ds")
+    make_dataset(d / "ds", "paper", 2, 3, frames_per_recording=2, progress=False)
+    path = d / "ds.rrd"
+    assert view_cmd.run(_parse([str(d / "ds"), "--mode", "paper", "--save", str(path)])) == 0
+    return d / "ds", path, viewer.read_rrd(path)
+
+
+def test_dataset_rrd_verifies_and_holds_each_sample_with_its_label(dataset_run):
+    from perception.dataset import evaluate, load_dataset
+
+    root, path, summary = dataset_run
+    assert "without error" in viewer.verify_rrd(path)
+    ents = summary["entities"]
+    data = load_dataset(root)
+    for p in ("/world/camera", "/world/camera/depth", "/world/strip", "/sagittal/points", "/sagittal/keypoints",
+              "/sagittal/z_m_raw", "/sagittal/truth", "/joint/p"):
+        assert "sample" in ents[p]["timelines"], p
+        assert ents[p]["rows"] >= len(data.samples), p
+    # Each sample's label box is drawn; the sagittal truth outline has the label's height.
+    boxes = _positions(ents["/sagittal/truth"], "Boxes2D:half_sizes")
+    assert [round(2 * b[0][1], 6) for b in boxes] == [s.label.height_m for s in data.samples]
+    # What the viewer shows is what `stepsight eval` scored (same pose source, same pipeline).
+    report = evaluate(data, mode="paper", pose="gt", progress=False)
+    assert report["n_detected"] == 2
+    z_raw_logged = np.array([-s[0][0, 1] for s in _positions(ents["/sagittal/z_m_raw"], "LineStrips2D:strips")])
+    x_c_logged = np.array([v[0][0] for v in _positions(ents["/sagittal/x_c"], "Arrows2D:vectors")])
+    heights = np.array([s.label.height_m for s in data.samples])
+    fronts = np.array([s.label.front_distance_m for s in data.samples])
+    assert np.mean(np.abs(z_raw_logged - heights)) == pytest.approx(report["height_mae_m"], abs=1e-6)
+    assert np.mean(np.abs(x_c_logged - fronts)) == pytest.approx(report["distance_mae_m"], abs=1e-6)
+    strip_counts = [len(p) for p in _positions(ents["/world/strip"], "Points3D:positions")]
+    assert all(n > 1000 for n in strip_counts)
+    views = {name for _, name, _ in summary["views"] if name}
+    assert set(viewer.VIEW_NAMES) <= views
+
+
+def test_dataset_with_a_missing_recording_is_reported_not_fatal(tmp_path, capsys):
+    from perception.dataset import make_dataset
+
+    make_dataset(tmp_path / "ds", "paper", 4, 3, frames_per_recording=2, progress=False)
+    (tmp_path / "ds" / "recordings" / "00000.db3").unlink()
+    out = tmp_path / "v.rrd"
+    assert view_cmd.run(_parse([str(tmp_path / "ds"), "--save", str(out)])) == 0
+    assert "samples 2, skipped 2" in capsys.readouterr().out
+    logs = viewer.read_rrd(out)["entities"]["/log/estimate"]["values"]["TextLog:text"]
+    assert sum("skipped" in t[0] and "not found" in t[0] for t in logs) == 2

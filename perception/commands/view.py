@@ -45,9 +45,10 @@ def register(subparsers) -> None:
     src.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
     src.add_argument("--box", nargs=2, type=float, metavar=("HEIGHT_M", "DISTANCE_M"),
                      help="one exact ray-cast frame of a box HEIGHT_M high, DISTANCE_M ahead of the toe")
-    src.add_argument("--pose", default="legstates",
-                     help="recordings: 'legstates' (FILE.legstates.jsonl beside the recording), 'accel' "
-                          "(accelerometer + ground plane) or a pose JSON file (default legstates)")
+    src.add_argument("--pose", default=None,
+                     help="recordings: 'legstates' (FILE.legstates.jsonl beside the recording; the default), 'accel' "
+                          "(accelerometer + ground plane) or a pose JSON file; datasets: 'gt' (the default), "
+                          "'leg' or 'accel', as in `stepsight eval`")
     src.add_argument("--toe", nargs=2, type=float, metavar=("X_M", "Z_M"), default=None,
                      help="toe (x, z) in the world frame when the pose source does not give it (default 0 0)")
     src.add_argument("--foot-y-m", type=float, default=None, help="foot's sagittal plane y when not given (default 0)")
@@ -262,17 +263,91 @@ def log_recording(rec, path, args, config=None) -> dict:
     return {"frames": shown, "invalid": invalid}
 
 
+def _label_box(sample):
+    """The labelled obstacle as a world-frame box (None on level ground)."""
+    from ..scene import Box
+
+    lab = sample.label
+    if not lab.obstacle or lab.height_m <= 0:
+        return None
+    front = sample.toe_m[0] + lab.front_distance_m
+    yc = sample.foot_y_m + float(lab.extra.get("lateral_offset_m", 0.0))
+    length = lab.length_m if lab.length_m > 0 else 0.3
+    width = lab.width_m if lab.width_m > 0 else 0.4
+    return Box.on_ground(front, length, width, lab.height_m, yc)
+
+
 def log_dataset(rec, root, args, config=None) -> dict:
-    """Dataset samples (``--first``, ``--limit``) on the ``sample`` timeline, each with its label."""
+    """Dataset samples (``--first``, ``--limit``) on the ``sample`` timeline, each with its label.
+
+    The pose source is the evaluation's (``gt``, ``leg`` or ``accel``, :func:`perception.dataset.evaluate`),
+    so a sample looks here as it was scored. A sample whose depth cannot be read, or whose pose
+    cannot be computed, is reported in the text log and skipped; the others are still shown.
+    """
+    import numpy as np
+
     from .. import dataset as ds
     from .. import viewer
+    from ..leg import stance_chain
+    from ..recording import RecordingError, read_recording
 
-    return ds.log_to_viewer(rec, root, first=args.first, limit=args.limit, config=config) \
-        if hasattr(ds, "log_to_viewer") else _log_dataset(rec, root, args, config)
-
-
-def _log_dataset(rec, root, args, config=None) -> dict:
-    raise CommandError("dataset viewing needs perception.dataset (not available yet)")
+    pose = args.pose if args.pose in ds.POSE_SOURCES else None
+    if pose is None:
+        raise CommandError(f"--pose: datasets take one of {ds.POSE_SOURCES}, got {args.pose!r}")
+    data = ds.load_dataset(root)
+    chosen = list(enumerate(data.samples))[args.first:args.first + args.limit]
+    if not chosen:
+        raise CommandError(f"{root}: no samples from index {args.first} ({len(data.samples)} in the dataset)")
+    tag = "SYNTHETIC" if data.synthetic else "recorded"
+    viewer.log_text(rec, "log/dataset", f"dataset {data.name} ({tag}), {len(data.samples)} samples, pose {pose}")
+    cache: dict = {}
+    shown, skipped, static_done = 0, 0, False
+    for i, sample in chosen:
+        viewer.set_time(rec, sample=i)
+        lab = sample.label
+        desc = (f"sample {sample.id}: {lab.task}" + (f", {lab.height_m * 100:.1f} cm at {lab.front_distance_m * 100:.1f} cm"
+                                                     f"{'' if lab.in_view else ' (out of view)'}" if lab.obstacle else ""))
+        try:
+            if sample.recording is not None:
+                key = str(sample.recording)
+                if key not in cache:
+                    cache.clear()  # one recording in memory at a time
+                    want = [s.frame for _, s in chosen if s.recording == sample.recording]
+                    cache[key] = read_recording(sample.recording, frames=want)
+                r = cache[key]
+                if sample.frame >= len(r.depth_frames):
+                    raise ValueError(f"frame {sample.frame} out of range ({len(r.depth_frames)} frames)")
+                ts, depth = r.depth_frames[sample.frame]
+                intr, accel = r.intrinsics, r.accel
+            else:
+                depth, intr, accel, ts = ds._load_depth_image(sample.depth), sample.intrinsics, [], 0.0
+            ts = sample.timestamp_s if sample.timestamp_s is not None else ts
+            T, toe, foot_y = ds._pose_for(sample, pose, depth, intr, accel, ts, data.geometry, data.mount)
+        except (FileNotFoundError, RecordingError, RuntimeError, ValueError) as e:
+            viewer.log_text(rec, "log/estimate", f"{desc}: skipped ({e})")
+            skipped += 1
+            continue
+        if not static_done:
+            viewer.log_static(rec, intr)
+            static_done = True
+        leg = sample.leg_true or sample.leg
+        chain = angles = None
+        if leg is not None:
+            chain = stance_chain(leg.thigh_pitch_rad, leg.knee_rad, leg.ankle_rad, tuple(toe), data.geometry)
+            angles = (leg.thigh_pitch_rad, leg.knee_rad)
+        box = _label_box(sample)
+        info = log_perception_frame(rec, depth, intr, T, np.asarray(toe, float), foot_y_m=foot_y, config=config,
+                                    chain=chain, leg_angles_rad=angles, truth_boxes=() if box is None else (box,),
+                                    true_front_m=None if box is None else box.x_min_m,
+                                    true_height_m=None if box is None else box.z_max_m, timestamp_s=float(ts))
+        viewer.log_text(rec, "log/label", desc)
+        est = info["estimate"]
+        viewer.log_scalar(rec, "series/height/z_m", est.z_m)
+        viewer.log_scalar(rec, "series/height/toe_z_m", float(toe[1]))
+        shown += 1
+    if not static_done:
+        viewer.log_static(rec)
+    return {"samples": shown, "skipped": skipped, "data": tag.lower()}
 
 
 def log_simulated(rec, args) -> dict:
@@ -311,24 +386,34 @@ def run(args) -> int:
     if save_path.suffix != ".rrd":
         raise CommandError(f"--save: expected a .rrd file name, got {str(save_path)!r}")
 
+    # The input decides the timeline the viewer opens on (and the time series plot against).
+    if args.simulate or args.box is not None:
+        kind, timeline = ("simulate" if args.simulate else "box"), viewer.TIMELINE_TIME
+    else:
+        src = Path(args.source)
+        if not src.exists():
+            raise FileNotFoundError(f"view: no such recording or dataset: {src}")
+        if src.is_dir() or src.name == "dataset.json":
+            kind, timeline = "dataset", viewer.TIMELINE_SAMPLE
+            args.pose = args.pose or "gt"
+        elif src.suffix.lower() in (".db3", ".bag"):
+            kind, timeline = "recording", viewer.TIMELINE_FRAME
+            args.pose = args.pose or "legstates"
+        else:
+            raise CommandError(f"view: expected a .db3/.bag recording or a dataset directory, got {src}")
+
     rec = viewer.new_recording("view")
-    viewer.save(rec, save_path)
+    viewer.save(rec, save_path, viewer.blueprint(timeline=timeline))
     try:
-        if args.simulate:
+        if kind == "simulate":
             info = log_simulated(rec, args)
-        elif args.box is not None:
+        elif kind == "box":
             info = log_box(rec, args.box[0], args.box[1], config)
             info = {k: v for k, v in info.items() if k != "estimate"} | {"estimate": _describe(info["estimate"])}
+        elif kind == "dataset":
+            info = log_dataset(rec, src, args, config)
         else:
-            src = Path(args.source)
-            if not src.exists():
-                raise FileNotFoundError(f"view: no such recording or dataset: {src}")
-            if src.is_dir():
-                info = log_dataset(rec, src, args, config)
-            elif src.suffix.lower() in (".db3", ".bag"):
-                info = log_recording(rec, src, args, config)
-            else:
-                raise CommandError(f"view: expected a .db3/.bag recording or a dataset directory, got {src}")
+            info = log_recording(rec, src, args, config)
     finally:
         viewer.finish(rec)
     print(f"stepsight view: wrote {save_path} ({save_path.stat().st_size / 1e6:.1f} MB): "
