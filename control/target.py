@@ -284,7 +284,7 @@ def session_specs(preset: str, n_steps: int, seed: int) -> list:
     out = [specs[i] for i in order]
     while len(out) < n_steps:
         out += [specs[i] for i in rng.permutation(len(specs))]
-    return [replace(s, index=k) for k, s in enumerate(out[:n_steps])]
+    return out[:n_steps]
 
 
 def course_of(specs) -> list:
