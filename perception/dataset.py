@@ -587,6 +587,9 @@ def evaluate(dataset: Dataset, *, mode: str = "refined", pose: str = "gt", jobs:
     for s in sorted(dataset.samples, key=lambda s: (TASKS.index(s.label.task), s.label.height_m, s.label.front_distance_m)):
         bins.setdefault(bin_key(s.label), []).append((s.label, by_id[s.id]))
     report["bins"] = [{"task": k[0], "height_bin": k[1], "distance_bin": k[2], **_stats(v)} for k, v in bins.items()]
+    keys = ("status", "reason", "z_m_raw", "z_m", "x_c", "x_c_raw", "fallback", "toe_z_m")
+    report["per_sample"] = [dict({"id": s.id}, **{k: by_id[s.id][k] for k in keys if k in by_id[s.id]})
+                            for s in dataset.samples]
     pipe = np.array([r["pipeline_s"] for _, r in rows if "pipeline_s" in r]) * 1e3
     read = np.array([r["read_s"] for _, r in rows]) * 1e3
     report["timing"] = {
