@@ -126,6 +126,20 @@ class Intrinsics:
                    model=str(intr.model).split(".")[-1], coeffs=tuple(intr.coeffs),
                    depth_units_m=float(depth_units_m))
 
+    @classmethod
+    def from_profile(cls, profile, depth_units_m: float | None = None, sensor=None) -> "Intrinsics":
+        """Build from a pyrealsense2 depth stream profile (``rs.stream_profile`` or ``rs.video_stream_profile``).
+
+        The depth units come from ``depth_units_m``, else from ``sensor``'s depth scale (a
+        ``rs.sensor`` that is a depth sensor), else 0.001.
+        """
+        vp = profile.as_video_stream_profile() if hasattr(profile, "as_video_stream_profile") else profile
+        if depth_units_m is None:
+            depth_units_m = 0.001
+            if sensor is not None and sensor.is_depth_sensor():
+                depth_units_m = float(sensor.as_depth_sensor().get_depth_scale())
+        return cls.from_rs(vp.get_intrinsics(), depth_units_m)
+
     def to_rs(self):
         """The same intrinsics as a ``pyrealsense2.intrinsics``."""
         import pyrealsense2 as rs
