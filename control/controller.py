@@ -97,7 +97,7 @@ class ControllerConfig:
     """
 
     dt_s: float = 0.001
-    k_max: float = 2.5
+    k_max: float = 4.0
     k1_max: float = 8.0
     theta_0_rad: float = math.radians(8.0)
     alpha_1: float = 0.02
@@ -108,7 +108,7 @@ class ControllerConfig:
     knee_velocity_max_rad_s: float = 10.0
     obstacle_max_age_s: float = 1.0
     ankle_return_s: float = 0.25
-    hip_velocity_floor_rad_s: float = 0.3
+    hip_velocity_floor_rad_s: float = 1.0
     min_hip_distance_rad: float = math.radians(3.0)
     converge_tol_rad: float = math.radians(1.0)
     delta_m: float = DELTA_M
@@ -503,7 +503,9 @@ class SwingController:
         if k < 0.0 and not self._mz_frozen:
             self._mz_frozen = True
             self._z_h_mz = zh
-        if k <= -c.k_max or target_err <= c.converge_tol_rad:
+        # Phase three only extends: a non-negative slope (the hip moved back before the frozen peak)
+        # is treated like saturation, so the knee converges to the lean instead of flexing again.
+        if k <= -c.k_max or k >= 0.0 or target_err <= c.converge_tol_rad:
             if target_err <= c.converge_tol_rad:
                 self._enter_phase(4, t)
                 return thd

@@ -154,7 +154,9 @@ def sample_params(task: str, rng: np.random.Generator, box=None) -> UserParams:
     h = min(box.z_max_m, 0.16)
     frac = h / 0.16
     hold = math.radians(32.0 - 20.0 * frac + float(rng.uniform(-2.0, 2.0)))
-    common = dict(hip_hike_m=float(rng.uniform(0.6, 1.0)) * 0.04 * frac, hold_angle_rad=hold,
+    # After a high step the user brings the thigh back faster while lowering the hip to land.
+    common = dict(extend_speed_rad_s=float(rng.uniform(0.8, 1.2)),
+                  hip_hike_m=float(rng.uniform(0.6, 1.0)) * 0.04 * frac, hold_angle_rad=hold,
                   hold_creep_rad_s=float(rng.uniform(0.1, 0.2)),
                   flex_peak_rad=math.radians(36.0 + 16.0 * frac + float(rng.uniform(0.0, 4.0))),
                   flex_rate_rad_s=float(rng.uniform(1.8, 2.5)))
@@ -294,7 +296,7 @@ class SimulatedUser:
             room = p.flex_peak_rad - th_prev
             # Towards the peak, then on slowly (up to 10 deg more) while the shank has not swung forward.
             th = th_prev + max(min(p.flex_rate_rad_s * dt, room * 20.0 * dt),
-                               0.2 * dt if th_prev < p.flex_peak_rad + math.radians(10.0) else 0.0)
+                               0.3 * dt if th_prev < p.flex_peak_rad + math.radians(10.0) else 0.0)
             gain = p.progression_gain
         else:  # land
             th = self._th_ref - p.extend_speed_rad_s * (t - self.landing_start_s)
