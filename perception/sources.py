@@ -31,7 +31,7 @@ import json
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
@@ -73,6 +73,8 @@ class Frame:
         Every motion sample that arrived since the previous depth frame (empty on a D435).
     arrival_s : float
         Host ``time.perf_counter()`` when the frame reached the source (latency reference).
+    leg_state : LegState or None
+        The leg state a synthetic frame was rendered at (its exact pose); None from a camera.
     """
 
     depth: np.ndarray
@@ -81,6 +83,7 @@ class Frame:
     intrinsics: Intrinsics
     imu: tuple = ()
     arrival_s: float = 0.0
+    leg_state: LegState | None = None
 
     @property
     def depth_m(self) -> np.ndarray:
@@ -660,7 +663,9 @@ class SyntheticSource(_SourceBase):
     ----------
     render_fn : callable(world_from_camera, timestamp_s) -> (H, W) float64 metres
         Depth renderer; :func:`exact_renderer` ray casts a :class:`perception.scene.Scene`.
-    pose_fn : callable() -> (4x4, float) or None
+    pose_fn : callable() -> (4x4, float) or (4x4, float, LegState) or None
+        The pose and timestamp of the next frame (and the leg state it came from, kept in
+        ``Frame.leg_state``), or None for no frame now.
     intrinsics : Intrinsics
     fps : float
 
@@ -706,7 +711,7 @@ class SyntheticSource(_SourceBase):
         pose = self.pose_fn()
         if pose is None:
             return None
-        world_from_camera, ts = pose
+        world_from_camera, ts = pose[0], pose[1]
         try:
             depth_m = np.asarray(self.render_fn(world_from_camera, ts), dtype=np.float64)
             counts = np.clip(np.round(depth_m / self.intrinsics.depth_units_m), 0, 65535).astype(np.uint16)
@@ -715,6 +720,8 @@ class SyntheticSource(_SourceBase):
             self.stats.last_error = f"render: {e}"
             return None
         frame = self._make_frame(counts, float(ts), self._n, self.intrinsics, time.perf_counter())
+        if len(pose) > 2:
+            frame = replace(frame, leg_state=pose[2])
         self._n += 1
         self.stats.frames_out += 1
         return frame

@@ -74,6 +74,8 @@ def register(subparsers) -> None:
                    help="leg states older than this give no pose: frames are not used (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="synthetic sensor-noise seed (default %(default)s)")
     p.add_argument("--resolution", default="848x480", help="synthetic depth resolution WxH (default %(default)s)")
+    p.add_argument("--noise", choices=("d435", "harder", "exact"), default="d435",
+                   help="synthetic depth error model (perception.simulator.D435Noise; default %(default)s)")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--status-s", type=float, default=1.0, help="status line period, 0 for none (default %(default)s)")
     p.add_argument("--json", metavar="FILE", help="write the summary (counts, latency) as JSON")
@@ -105,34 +107,48 @@ class RecordedLegStates:
 
 
 class UdpLegStates:
-    """Leg states from the controller (``SSLG``), the newest one for each frame.
+    """Leg states from the controller (``SSLG``), matched to frames by host arrival time.
 
-    Frames and leg states are on different clocks (device, controller); the newest accepted state
-    is used, and none once the receiver's watchdog says it is older than ``timeout_s``. Every
-    accepted state is also kept briefly (``history``) for the trigger.
+    Frames and leg states are on different clocks (device, controller), so a frame gets the newest
+    state that had arrived when the frame arrived (host clock), and none if that state was then
+    older than ``timeout_s`` (the watchdog: no pose, the frame is not used). States are kept for
+    ``history_s``.
     """
 
-    def __init__(self, endpoint, timeout_s: float = 0.1):
+    def __init__(self, endpoint, timeout_s: float = 0.1, history_s: float = 1.0):
+        from collections import deque
+
         from ..link import Receiver
 
         self.endpoint = endpoint
+        self.timeout_s = timeout_s
         self.receiver = Receiver("leg", stale_after_s=timeout_s)
-        self.new_states = []
+        self.history_s = history_s
+        self._t = deque()
+        self._states = deque()
 
     def poll(self) -> None:
-        self.new_states = []
+        now = time.perf_counter()
         for d in self.endpoint.drain():
             m = self.receiver.feed(d)
             if m is not None and m is self.receiver.latest:
-                self.new_states.append(m.to_state())
+                self._t.append(now)
+                self._states.append(m)
+        while self._t and self._t[0] < now - self.history_s:
+            self._t.popleft()
+            self._states.popleft()
 
     def latest(self) -> LegState | None:
-        if self.receiver.latest is None or self.receiver.is_stale():
+        """The newest state, or None if none arrived within ``timeout_s``."""
+        if not self._t or time.perf_counter() - self._t[-1] > self.timeout_s:
             return None
-        return self.receiver.latest.to_state()
+        return self._states[-1].to_state()
 
     def state_for(self, frame) -> LegState | None:
-        return self.latest()
+        i = bisect.bisect_right(self._t, frame.arrival_s) - 1
+        if i < 0 or frame.arrival_s - self._t[i] > self.timeout_s:
+            return None
+        return self._states[i].to_state()
 
     def counters(self) -> dict:
         return self.receiver.counters.to_dict()
@@ -275,7 +291,7 @@ class StreamSession:
 
         s = self.summary
         s.frames += 1
-        state = self.legs.state_for(frame)
+        state = frame.leg_state if frame.leg_state is not None else self.legs.state_for(frame)
         if state is None:
             s.no_leg_state += 1
             return
@@ -358,6 +374,7 @@ class StreamSession:
                 self.legs.poll()
                 frame = self.source.read(cfg.read_timeout_s)
                 if frame is not None:
+                    self.legs.poll()  # states that came while waiting for the frame
                     self.process(frame)
                 elif self.source.stats.eof:
                     end = "end of source"
@@ -424,7 +441,11 @@ def run(args) -> int:
             if args.serial:
                 src = LiveSource(serial=None if args.serial == "any" else args.serial, fps=args.fps, imu=not args.no_imu)
             else:
-                src = synthetic_source(args.synthetic, legs, _parse_resolution(args.resolution), args.fps, args.seed)
+                from ..simulator import D435Noise
+
+                noise = {"d435": D435Noise(), "harder": D435Noise.harder(), "exact": D435Noise.exact()}[args.noise]
+                src = synthetic_source(args.synthetic, legs, _parse_resolution(args.resolution), args.fps, args.seed,
+                                       noise=noise)
         trigger = None if args.every_frame else _make_trigger()
         session = StreamSession(src, legs, sender, trigger, PipelineConfig(mode=args.mode), cfg)
         prev = signal.getsignal(signal.SIGTERM)
@@ -486,7 +507,8 @@ def _make_trigger():
     return LateStanceWindow()
 
 
-def synthetic_source(course_path, legs, resolution=(848, 480), fps: float = 90, seed: int = 0):
+def synthetic_source(course_path, legs, resolution=(848, 480), fps: float = 90, seed: int = 0, noise=None,
+                     window=None):
     """A :class:`perception.sources.SyntheticSource` of a course, posed by the newest received leg state."""
     from ..camera import Intrinsics
     from ..sources import SyntheticSource, d435_renderer, load_course
@@ -494,12 +516,15 @@ def synthetic_source(course_path, legs, resolution=(848, 480), fps: float = 90, 
 
     course = load_course(course_path)
     intr = Intrinsics.d435_default(*resolution)
-    render = d435_renderer(course, intr, seed)
+    render = d435_renderer(course, intr, seed, noise=noise)
+    window = LateStanceWindow() if window is None else window
 
     def pose():
+        legs.poll()
         st = legs.latest()
-        if st is None or not st.stance:
-            return None  # no leg state, or in swing: the camera is not used
-        return world_from_camera_from_leg(st), st.timestamp_s
+        # Rendering costs tens of milliseconds: only frames that late stance will use are rendered.
+        if st is None or not window.update(st):
+            return None
+        return world_from_camera_from_leg(st), st.timestamp_s, st
 
     return SyntheticSource(render, pose, intr, fps)
