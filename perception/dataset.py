@@ -28,7 +28,7 @@ from .leg import CameraMount, LegGeometry, LegState
 FORMAT = "stepsight-dataset"
 VERSION = 1
 TASKS = ("level", "step_over", "step_on")
-POSE_SOURCES = ("gt", "leg", "accel")
+POSE_SOURCES = ("gt", "leg", "accel", "accel-raw")
 #: z_m' above the toe by more than this is "an obstacle" (false obstacle on level ground, detection).
 OBSTACLE_REPORT_THRESHOLD_M = 0.02
 #: Height bins (metres, [lo, hi)) and distance bins of the report.
@@ -418,11 +418,61 @@ def _pose_for(sample: Sample, pose: str, depth, intr, accel, ts, geometry, mount
     a = _accel_at(accel, ts)
     if a is None:
         raise ValueError("no_accel_samples")
-    T_acc = world_from_camera_from_accel(a, _ground_points(depth, intr))
+    points = _ground_points(depth, intr)
     # the toe's place relative to the camera comes from the leg (the accelerometer cannot see it)
     toe_cam = np.linalg.inv(T_leg) @ np.array([sample.leg.toe_x_m, sample.leg.foot_y_m, sample.leg.toe_z_m, 1.0])
+    if pose == "accel-raw":
+        T_acc = world_from_camera_from_accel(a, points)
+    else:
+        T_acc = _accel_ground_pose(a, points, toe_cam[:3])
     toe_w = T_acc @ toe_cam
     return T_acc, np.array([toe_w[0], toe_w[2]]), float(toe_w[1])
+
+
+def _accel_ground_pose(accel_camera, points_camera, toe_camera, max_tilt_rad: float = math.radians(20.0),
+                       max_toe_offset_m: float = 0.05) -> np.ndarray:
+    """Camera pose from the accelerometer and the ground plane that the stance toe stands on.
+
+    During late stance the thigh accelerates (knee flexing, thigh swinging forward), so one
+    accelerometer sample is off the gravity direction by several degrees (about 12 deg in the
+    simulator, which moves the camera as the late-stance leg model does). The accelerometer is
+    therefore used only to pick planes within ``max_tilt_rad`` of its up direction; of up to three
+    such RANSAC planes (:func:`perception.transform.fit_ground_plane`), the one passing nearest the
+    toe (placed by the leg model) is the ground, and its normal gives pitch and roll, its distance
+    the height. World x is the optical axis projected on the ground (yaw is unobservable).
+
+    Raises
+    ------
+    GroundPlaneError
+        No plane within ``max_tilt_rad`` passes within ``max_toe_offset_m`` of the toe.
+    """
+    from .transform import GroundPlaneError, fit_ground_plane, rotation_from_accel
+
+    up_a = rotation_from_accel(accel_camera)[2]
+    p = np.asarray(points_camera, float)
+    remaining = np.arange(len(p))
+    best = None
+    for k in range(3):
+        if len(remaining) < 100:
+            break
+        try:
+            n, off, inl = fit_ground_plane(p[remaining], up_a, max_tilt_rad=max_tilt_rad, seed=k)
+        except GroundPlaneError:
+            break
+        d_toe = abs(float(n @ toe_camera + off))
+        if best is None or d_toe < best[0]:
+            best = (d_toe, n, off)
+        remaining = np.delete(remaining, inl)
+    if best is None or best[0] > max_toe_offset_m:
+        raise GroundPlaneError(f"ground plane: no plane within {math.degrees(max_tilt_rad):.0f} deg of the "
+                               f"accelerometer's up passes within {max_toe_offset_m * 100:.0f} cm of the toe")
+    _, n, off = best
+    f = np.array([0.0, 0.0, 1.0]) - n[2] * n
+    x = f / np.linalg.norm(f)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, np.cross(n, x), n])
+    T[2, 3] = off  # the camera's distance above the plane n.p + off = 0
+    return T
 
 
 def _eval_group(samples, pose: str, mode: str, geometry, mount) -> list:
@@ -491,6 +541,35 @@ def _eval_group(samples, pose: str, mode: str, geometry, mount) -> list:
                    toe_z_m=float(toe[1]), pose_s=t2 - t1, pipeline_s=t3 - t2)
         out.append(rec)
     return out
+
+
+def _warm_up(intrinsics_list, recording=None) -> float:
+    """Import the pipeline and build its rays for these intrinsics (in a worker); returns seconds.
+
+    ``recording``: one recording of the dataset, read once so that the SDK is loaded and its
+    intrinsics (float32 as stored) are warmed up as well.
+    """
+    t0 = time.perf_counter()
+    from .pipeline import PipelineConfig, estimate_obstacle
+    from .recording import read_recording
+
+    intrinsics_list = list(intrinsics_list)
+    if recording is not None:
+        try:
+            intrinsics_list.append(read_recording(recording, depth=False).intrinsics)
+        except (OSError, ValueError):  # a broken recording is reported by the evaluation itself
+            pass
+    for intr in intrinsics_list:
+        T = np.eye(4)
+        T[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+        T[2, 3] = 0.5
+        # a flat floor seen from 0.5 m: runs every stage once (K-means included)
+        v = np.arange(intr.height, dtype=np.float64)[:, None] - intr.ppy
+        depth = np.where(v > 1, 0.5 * intr.fy / np.maximum(v, 1), 0.0) * np.ones((1, intr.width))
+        counts = np.clip(np.rint(depth / intr.depth_units_m), 0, 65535).astype(np.uint16)
+        for mode in ("paper", "refined"):
+            estimate_obstacle(counts, intr, T, (0.0, 0.0), PipelineConfig(mode=mode))
+    return time.perf_counter() - t0
 
 
 def _bin_of(value: float, bins) -> str:
@@ -565,18 +644,52 @@ def evaluate(dataset: Dataset, *, mode: str = "refined", pose: str = "gt", jobs:
         key = str(s.recording) if s.recording is not None else f"image:{s.id}"
         groups.setdefault(key, []).append(s)
     group_list = list(groups.values())
-    t0 = time.perf_counter()
+    # Warm up (imports, rays, the first K-means) before the clock starts, in every worker; the
+    # throughput is that of the evaluation proper, the warm-up time is reported beside it.
+    intrs = sorted({s.intrinsics for s in dataset.samples if s.intrinsics is not None}, key=repr)
+    first_rec = next((s.recording for s in dataset.samples if s.recording is not None), None)
+    tw = time.perf_counter()
     if jobs == 1:
-        results = (_eval_group(g, pose, mode, dataset.geometry, dataset.mount) for g in group_list)
+        _warm_up(intrs, first_rec)
     else:
-        results = Parallel(n_jobs=jobs, return_as="generator", batch_size=1)(
-            delayed(_eval_group)(g, pose, mode, dataset.geometry, dataset.mount) for g in group_list)
+        import os
+
+        n_workers = os.cpu_count() if jobs == -1 else jobs
+        Parallel(n_jobs=jobs)(delayed(_warm_up)(intrs, first_rec) for _ in range(2 * n_workers))
+    warm = time.perf_counter() - tw
+    t0 = time.perf_counter()
     by_id = {}
     with tqdm(total=len(dataset.samples), desc=f"eval {mode}/{pose}", unit="sample", disable=not progress) as bar:
-        for res in results:
-            for r in res:
-                by_id[r["id"]] = r
-            bar.update(len(res))
+        if jobs == 1:
+            for g in group_list:
+                res = _eval_group(g, pose, mode, dataset.geometry, dataset.mount)
+                by_id.update((r["id"], r) for r in res)
+                bar.update(len(res))
+        else:
+            # A worker that dies (the SDK aborting on a file) must not end the evaluation: the
+            # groups not finished are submitted again; a group that is in flight at three crashes
+            # is reported as invalid.
+            from joblib.externals.loky.process_executor import TerminatedWorkerError
+
+            todo, crashes = list(group_list), {}
+            while todo:
+                try:
+                    results = Parallel(n_jobs=jobs, return_as="generator_unordered", batch_size=1)(
+                        delayed(_eval_group)(g, pose, mode, dataset.geometry, dataset.mount) for g in todo)
+                    for res in results:
+                        by_id.update((r["id"], r) for r in res)
+                        bar.update(len(res))
+                    todo = []
+                except TerminatedWorkerError:
+                    todo = [g for g in todo if g[0].id not in by_id]
+                    for g in todo:
+                        crashes[g[0].id] = crashes.get(g[0].id, 0) + 1
+                    for g in [g for g in todo if crashes[g[0].id] >= 3]:
+                        for smp in g:
+                            by_id[smp.id] = {"id": smp.id, "status": "unreadable", "read_s": 0.0,
+                                             "reason": "worker_crashed: the process reading this recording died"}
+                        bar.update(len(g))
+                    todo = [g for g in todo if crashes[g[0].id] < 3]
     wall = time.perf_counter() - t0
     rows = [(s.label, by_id[s.id]) for s in dataset.samples]
     report = {"dataset": dataset.name, "synthetic": dataset.synthetic, "mode": mode, "pose": pose, "jobs": jobs}
@@ -593,7 +706,7 @@ def evaluate(dataset: Dataset, *, mode: str = "refined", pose: str = "gt", jobs:
     pipe = np.array([r["pipeline_s"] for _, r in rows if "pipeline_s" in r]) * 1e3
     read = np.array([r["read_s"] for _, r in rows]) * 1e3
     report["timing"] = {
-        "wall_s": wall, "samples_per_s": len(rows) / wall if wall > 0 else None,
+        "wall_s": wall, "samples_per_s": len(rows) / wall if wall > 0 else None, "warm_up_s": warm,
         "pipeline_ms_median": float(np.median(pipe)) if pipe.size else None,
         "pipeline_ms_p99": float(np.percentile(pipe, 99)) if pipe.size else None,
         "read_ms_per_sample_median": float(np.median(read)) if read.size else None,
@@ -640,6 +753,6 @@ def format_report(report: dict) -> str:
     t = report["timing"]
     if t.get("samples_per_s"):
         lines.append(f"throughput: {report['n_samples']} samples in {t['wall_s']:.2f} s = {t['samples_per_s']:.0f} "
-                     f"samples/s with {report['jobs']} job(s); pipeline median {t['pipeline_ms_median'] or 0:.1f} ms, "
+                     f"samples/s with {report['jobs']} job(s) (after {t.get('warm_up_s', 0):.1f} s warm-up); pipeline median {t['pipeline_ms_median'] or 0:.1f} ms, "
                      f"p99 {t['pipeline_ms_p99'] or 0:.1f} ms; reading {t['read_ms_per_sample_median'] or 0:.1f} ms/sample")
     return "\n".join(lines)

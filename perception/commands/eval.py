@@ -17,9 +17,10 @@ def register(subparsers) -> None:
                               description=__doc__.split("\n\n")[0])
     p.add_argument("dataset", metavar="DATASET", help="dataset folder (with dataset.json)")
     p.add_argument("--mode", choices=("paper", "refined"), default="refined", help="pipeline mode (default refined)")
-    p.add_argument("--pose", choices=("gt", "leg", "accel"), default="gt",
-                   help="camera pose: ground truth, the leg state (with its sensor errors), or the "
-                        "accelerometer + RANSAC ground plane (default gt)")
+    p.add_argument("--pose", choices=("gt", "leg", "accel", "accel-raw"), default="gt",
+                   help="camera pose: ground truth; the leg state (with its sensor errors); the "
+                        "accelerometer + the RANSAC ground plane under the toe (accel); or pitch/roll "
+                        "from the accelerometer alone with the plane for the height (accel-raw) (default gt)")
     p.add_argument("--jobs", type=int, default=1, help="parallel workers (default 1; -1 = all cores)")
     p.add_argument("--json", metavar="OUT", help="write the report as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
