@@ -99,7 +99,7 @@ class ControllerConfig:
     dt_s: float = 0.001
     k_max: float = 4.0
     k1_max: float = 8.0
-    theta_0_rad: float = math.radians(8.0)
+    theta_0_rad: float = math.radians(12.0)
     alpha_1: float = 0.02
     alpha_2: float = 0.01
     grf_threshold_n: float = 50.0

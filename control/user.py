@@ -157,7 +157,7 @@ def sample_params(task: str, rng: np.random.Generator, box=None) -> UserParams:
     # After a high step the user brings the thigh back faster while lowering the hip to land.
     common = dict(extend_speed_rad_s=float(rng.uniform(0.8, 1.2)),
                   hip_hike_m=float(rng.uniform(0.6, 1.0)) * 0.04 * frac, hold_angle_rad=hold,
-                  hold_creep_rad_s=float(rng.uniform(0.1, 0.2)),
+                  hold_creep_rad_s=float(rng.uniform(0.0, 0.08)),
                   flex_peak_rad=math.radians(36.0 + 16.0 * frac + float(rng.uniform(0.0, 4.0))),
                   flex_rate_rad_s=float(rng.uniform(1.8, 2.5)))
     if task == "over":
