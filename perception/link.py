@@ -544,3 +544,58 @@ def hexdump(data: bytes) -> str:
     0000  53 53 4f 42
     """
     return "\n".join(f"{i:04x}  " + " ".join(f"{b:02x}" for b in data[i:i + 16]) for i in range(0, len(data), 16))
+
+
+# --------------------------------------------------------------------------------------- fuzzing
+def malformed_datagrams(kind: str, n: int, seed: int = 0) -> list:
+    """``n`` datagrams that a ``kind`` receiver must reject, each for a known reason.
+
+    A mix, in turn: random bytes of random length; random bytes of the exact size; a valid message
+    truncated or extended; a valid message with one byte corrupted (CRC-32 detects every such
+    error); the other message kind; a wrong version, reserved flag bits, or a NaN / infinite /
+    out-of-range float, each with its CRC recomputed so that only the later checks can catch it.
+    (Random bytes pass the magic, version and CRC checks with probability below 2^-60.)
+
+    Examples
+    --------
+    >>> rx = Receiver("leg")
+    >>> all(rx.feed(d, now_s=0.0) is None for d in malformed_datagrams("leg", 400, seed=1))
+    True
+    >>> rx.counters.rejected_total, min(rx.counters.rejected.values()) > 0
+    (400, True)
+    """
+    import random
+
+    if kind not in ("obstacle", "leg"):
+        raise ValueError(f"kind: expected 'obstacle' or 'leg', got {kind!r}")
+    rng = random.Random(seed)
+    ob = ObstacleMessage(FLAG_VALID, 42, 1_234_567_890, 9_876_543_210, 0.09, 0.35, 0.08, 0.35).pack()
+    lg = LegMessage(FLAG_STANCE, 7, 1_500_000, -0.2, 0.0, 0.3, 0.1, 600.0, 0.25, 0.0).pack()
+    good, other = (ob, lg) if kind == "obstacle" else (lg, ob)
+    size = len(good)
+    first_float = 28 if kind == "obstacle" else 20
+    n_flag_bits = 4 if kind == "obstacle" else 1
+    out = []
+    for i in range(n):
+        r = i % 8
+        if r == 0:
+            d = rng.randbytes(rng.randrange(0, 200))
+        elif r == 1:
+            d = rng.randbytes(size)
+        elif r == 2:
+            d = good[:rng.randrange(0, size)] if rng.random() < 0.5 else good + rng.randbytes(rng.randrange(1, 64))
+        elif r == 3:
+            j = rng.randrange(size)
+            d = good[:j] + bytes([good[j] ^ rng.randrange(1, 256)]) + good[j + 1:]
+        elif r == 4:
+            d = other
+        elif r == 5:
+            d = _with_crc(good[:4] + struct.pack("<H", rng.choice([0, 2, 3, 0xFFFF])) + good[6:])
+        elif r == 6:
+            d = _with_crc(good[:6] + struct.pack("<H", 1 << rng.randrange(n_flag_bits, 16)) + good[8:])
+        else:
+            j = first_float + 4 * rng.randrange((size - 4 - first_float) // 4)
+            v = rng.choice([float("nan"), float("inf"), -float("inf"), 1e6, -1e6])
+            d = _with_crc(good[:j] + struct.pack("<f", v) + good[j + 4:])
+        out.append(d)
+    return out

@@ -289,41 +289,8 @@ def test_parse_host_port():
 
 
 # ------------------------------------------------------------------------------- fuzz over real loopback UDP
-def _malformed(kind: str, rng: random.Random, n: int) -> list:
-    """n datagrams, each certain to be rejected, mixing random bytes with near-misses of real messages."""
-    good = (_obstacle() if kind == "obstacle" else _leg()).pack()
-    size = len(good)
-    other = (_leg() if kind == "obstacle" else _obstacle()).pack()
-    lo_f = 28 if kind == "obstacle" else 20
-    out = []
-    for i in range(n):
-        r = i % 8
-        if r == 0:
-            d = rng.randbytes(rng.randrange(0, 200))
-        elif r == 1:
-            d = rng.randbytes(size)
-        elif r == 2:
-            d = good[:rng.randrange(0, size)] if rng.random() < 0.5 else good + rng.randbytes(rng.randrange(1, 64))
-        elif r == 3:                                 # one corrupted byte anywhere: CRC-32 catches every one
-            j = rng.randrange(size)
-            d = good[:j] + bytes([good[j] ^ rng.randrange(1, 256)]) + good[j + 1:]
-        elif r == 4:
-            d = other
-        elif r == 5:                                 # wrong version, CRC recomputed
-            d = _with_crc(good[:4] + struct.pack("<H", rng.choice([0, 2, 3, 0xFFFF])) + good[6:])
-        elif r == 6:                                 # reserved flag bits, CRC recomputed
-            d = _with_crc(good[:6] + struct.pack("<H", 1 << rng.randrange(4 if kind == "obstacle" else 1, 16)) + good[8:])
-        else:                                        # NaN / inf / out of range float, CRC recomputed
-            j = lo_f + 4 * rng.randrange((size - 4 - lo_f) // 4)
-            v = rng.choice([float("nan"), float("inf"), -float("inf"), 1e6, -1e6])
-            d = _with_crc(good[:j] + struct.pack("<f", v) + good[j + 4:])
-        out.append(d)
-    return out
-
-
 def _fuzz_over_udp(kind: str, n_bad: int, valid_every: int, seed: int):
-    rng = random.Random(seed)
-    bad = _malformed(kind, rng, n_bad)
+    bad = link.malformed_datagrams(kind, n_bad, seed)
     make = (lambda s: _obstacle(seq=s).pack()) if kind == "obstacle" else (lambda s: _leg(seq=s).pack())
     rx_sock = UdpEndpoint(("127.0.0.1", 0), rcvbuf_bytes=4 << 20)
     tx = UdpEndpoint(("127.0.0.1", 0), peer=rx_sock.address)

@@ -191,3 +191,33 @@ def test_command_runs_a_recording_and_writes_the_summary(session_rec, tmp_path, 
     assert d["estimated"] == d["source"]["frames_in"] > 0 and d["latency"]["n"] == d["estimated"]
     assert len([m for m in msgs if not m.no_data]) >= d["estimated"]
     assert "frame arrival to message sent" in capsys.readouterr().out
+
+
+def test_the_streams_leg_state_receiver_survives_100k_malformed_datagrams():
+    """The receiver `stepsight stream` listens with (UdpLegStates), fed over real loopback UDP."""
+    from perception.link import malformed_datagrams
+
+    ep = UdpEndpoint(("127.0.0.1", 0), rcvbuf_bytes=4 << 20)
+    tx = UdpEndpoint(("127.0.0.1", 0), peer=ep.address)
+    legs = UdpLegStates(ep, timeout_s=10.0)
+    bad = malformed_datagrams("leg", 100_000, seed=11)
+    sent = n_valid = 0
+    seen = []
+    for start in range(0, len(bad), 64):
+        for d in bad[start:start + 64]:
+            tx.send(d)
+            sent += 1
+        st = LegState(float(n_valid), True, -0.2, 0.0, 0.3, 0.1, 600.0, float(n_valid % 500), 0.0)
+        tx.send(LegMessage.from_state(st, n_valid).pack())
+        n_valid += 1
+        sent += 1
+        deadline = time.monotonic() + 5
+        while legs.receiver.counters.received < sent and time.monotonic() < deadline:
+            ep.wait(0.2)
+            legs.poll()
+        seen.append(legs.latest().timestamp_s)
+    ep.close()
+    tx.close()
+    c = legs.receiver.counters
+    assert c.received == sent and c.rejected_total == 100_000 and c.accepted == n_valid
+    assert seen == [float(i) for i in range(n_valid)]        # every valid state delivered, in order

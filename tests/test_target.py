@@ -151,3 +151,32 @@ def test_whole_loop_over_loopback(tmp_path):
     s = json.loads(summary_json.read_text())
     assert s["estimated"] > 0 and s["latency"]["n"] == s["estimated"]
     assert s["legs"]["accepted"] > 500 and s["legs"]["rejected_total"] == 0
+
+
+def test_the_targets_obstacle_receiver_survives_100k_malformed_datagrams():
+    """The receiver `stepsight controller` listens with (TargetLink), fed over real loopback UDP."""
+    from perception.link import malformed_datagrams
+
+    ep = UdpEndpoint(("127.0.0.1", 0), rcvbuf_bytes=4 << 20)
+    tx = UdpEndpoint(("127.0.0.1", 0), peer=ep.address)
+    link = TargetLink(ep)
+    link.remember_toe(0.0, (0.0, 0.0))
+    bad = malformed_datagrams("obstacle", 100_000, seed=12)
+    sent = n_valid = 0
+    used = []
+    for start in range(0, len(bad), 64):
+        for d in bad[start:start + 64]:
+            tx.send(d)
+            sent += 1
+        tx.send(_msg(n_valid, 1000 * (n_valid + 1)))
+        n_valid += 1
+        sent += 1
+        deadline = time.monotonic() + 5
+        while link.receiver.counters.received < sent and time.monotonic() < deadline:
+            ep.wait(0.2)
+            used += link.poll()
+    ep.close()
+    tx.close()
+    c = link.receiver.counters
+    assert c.received == sent and c.rejected_total == 100_000 and c.accepted == n_valid
+    assert len(used) == n_valid and all(e.valid and math.isfinite(e.z_m) for e in used)
