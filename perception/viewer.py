@@ -360,6 +360,16 @@ def log_leg(rec: rr.RecordingStream, chain: StanceChain, foot_y_m: float = 0.0, 
     rec.log("world/leg/toe", rr.Points3D([w(chain.toe)], colors=[_C_TOE], radii=_UI(7.0), labels=["toe"]))
 
 
+def log_swing_leg(rec: rr.RecordingStream, hip_xz, knee_xz, ankle_xz, sole_xz, heel_xz, toe_xz, phase: int = 0,
+                  foot_y_m: float = 0.0) -> None:
+    """The swing leg's segments (``world/swing_leg``) in the phase's colour, sagittal points (x, z) in metres."""
+    def w(p):
+        return [float(p[0]), float(foot_y_m), float(p[1])]
+
+    rec.log("world/swing_leg", rr.LineStrips3D([[w(hip_xz), w(knee_xz), w(ankle_xz), w(sole_xz)], [w(heel_xz), w(toe_xz)]],
+                                               colors=[PHASE_COLORS.get(int(phase), (255, 255, 255))], radii=_UI(3.0)))
+
+
 def log_boxes_3d(rec: rr.RecordingStream, boxes, path: str = "world/obstacle/true") -> int:
     """Labelled obstacle boxes (:class:`perception.scene.Box`) as wireframes; returns the count."""
     boxes = tuple(boxes)

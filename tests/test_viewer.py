@@ -235,3 +235,77 @@ def test_dataset_with_a_missing_recording_is_reported_not_fatal(tmp_path, capsys
     assert "samples 2, skipped 2" in capsys.readouterr().out
     logs = viewer.read_rrd(out)["entities"]["/log/estimate"]["values"]["TextLog:text"]
     assert sum("skipped" in t[0] and "not found" in t[0] for t in logs) == 2
+
+
+@pytest.fixture(scope="module")
+def trial_run(tmp_path_factory):
+    """A simulated step-over (8 cm, 40 cm) through `stepsight view --simulate` (ground-truth capture)."""
+    d = tmp_path_factory.mktemp("view_sim")
+    path = d / "sim.rrd"
+    args = _parse(["--simulate", "--task", "step-over", "--height-m", "0.08", "--distance-m", "0.4", "--seed", "1",
+                   "--perception", "gt", "--save", str(path)])
+    rec = viewer.new_recording("test-sim")
+    viewer.save(rec, path, viewer.blueprint())
+    info = view_cmd.log_simulated(rec, args)  # what run() does for --simulate, keeping the summary
+    viewer.finish(rec)
+    return path, info, viewer.read_rrd(path)
+
+
+def test_simulate_goes_through_the_viewers_entry_point():
+    from importlib.metadata import entry_points
+
+    eps = {ep.name: ep.value for ep in entry_points(group="stepsight.viewers")}
+    assert eps.get("trial") == "control.view_trial:log_trial"
+
+
+def test_simulated_trial_rrd_holds_regions_trajectory_and_series(trial_run):
+    path, info, summary = trial_run
+    assert "without error" in viewer.verify_rrd(path)
+    assert info["success"] and info["data"] == "synthetic"
+    ents = summary["entities"]
+    n = info["joint_frames"]
+    assert n > 30
+    for p in ("/joint/m_x", "/joint/m_z", "/joint/m_x/fill", "/joint/m_z/fill", "/joint/p", "/joint/trajectory",
+              "/world/swing_leg"):
+        assert ents[p]["timelines"] == {"time"}, p
+        assert ents[p]["rows"] >= n - 1, p  # one row a joint frame (M_x clears once the toe is past x_obs)
+    polys = [np.asarray(v[0]) for v in ents["/joint/m_z"]["values"]["LineStrips2D:strips"] if v]
+    assert len(polys) >= n - 1
+    for poly in polys:
+        assert poly.shape[1] == 2 and len(poly) > 10
+        assert np.all((poly[:, 0] >= -30 - 1e-6) & (poly[:, 0] <= 40 + 1e-6))  # degrees of hip angle
+        assert np.all((-poly[:, 1] >= -1e-6) & (-poly[:, 1] <= 85 + 1e-6))  # knee, negated for the y-down view
+    # The trajectory grows; its last row holds every swing tick logged, in phase-coloured pieces.
+    last = ents["/joint/trajectory"]["values"]["LineStrips2D:strips"][-1]
+    pieces = len(last)
+    assert 3 <= pieces <= 4
+    assert ents["/joint/tangent"]["components"]["LineStrips2D:strips"].count(1) > 0  # phase two drew it
+    ticks = info["ticks"]
+    for p in ("/series/angles/theta_h_deg", "/series/angles/theta_k_cmd_deg", "/series/phase/phase",
+              "/series/height/toe_z_m", "/series/height/z_m"):
+        assert ents[p]["components"]["Scalars:scalars"].count(1) == ticks, p
+    phases = np.ravel(ents["/series/phase/phase"]["values"]["Scalars:scalars"])
+    assert {1, 2, 3} <= set(phases.astype(int).tolist())
+    knee = np.ravel(ents["/series/angles/theta_k_deg"]["values"]["Scalars:scalars"])
+    assert knee.max() == pytest.approx(info["peak_knee_deg"], abs=0.2)
+    views = {name for _, name, _ in summary["views"] if name}
+    assert set(viewer.VIEW_NAMES) <= views
+
+
+def test_region_polygons_agree_with_forward_kinematics():
+    from control.kinematics import SwingModel
+    from control.regions import in_mx, in_mz
+    from control.view_trial import mx_polygon, mz_polygon
+
+    m = SwingModel.from_geometry()
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        z_h, z_m = rng.uniform(0.80, 0.92), rng.uniform(0.02, 0.20)
+        x_h, x_obs = rng.uniform(-0.3, 0.2), rng.uniform(0.1, 0.8)
+        for poly, inside in ((mz_polygon(z_h, z_m, m), lambda h, k: in_mz(h, k, z_h, z_m, m)),
+                             (mx_polygon(x_h, x_obs, m), lambda h, k: in_mx(h, k, x_h, x_obs, m))):
+            if len(poly) == 0:
+                continue
+            # Interior points of the outline (vertical midpoints of the hatch) lie in the region.
+            for (x0, y0), (x1, y1) in viewer.hatch_polygon(poly, math.radians(2.0)):
+                assert inside(x0, 0.5 * (y0 + y1)), (x0, y0, y1)

@@ -43,6 +43,10 @@ def register(subparsers) -> None:
     src.add_argument("--distance-m", type=float, default=0.40,
                      help="simulated obstacle front ahead of the toe at swing onset, metres (default 0.40)")
     src.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
+    src.add_argument("--perception", choices=("camera", "gt"), default="camera",
+                     help="simulated capture: a rendered D435 frame through the pipeline (default) or ground truth")
+    src.add_argument("--until-s", type=float, default=None,
+                     help="simulate: log only up to this time after toe-off (a snapshot of the swing)")
     src.add_argument("--box", nargs=2, type=float, metavar=("HEIGHT_M", "DISTANCE_M"),
                      help="one exact ray-cast frame of a box HEIGHT_M high, DISTANCE_M ahead of the toe")
     src.add_argument("--pose", default=None,
@@ -360,7 +364,7 @@ def log_simulated(rec, args) -> dict:
                            "(control.view_trial:log_trial); reinstall with `pip install -e .`")
     log_trial = eps[0].load()
     params = {"task": args.task, "height_m": args.height_m, "distance_m": args.distance_m, "seed": args.seed,
-              "mode": args.mode}
+              "mode": args.mode, "perception": args.perception, "until_s": args.until_s}
     return log_trial(rec, params)
 
 
