@@ -89,7 +89,7 @@ def test_invalid_result_is_safe():
     e = ObstacleEstimate.invalid("nan_toe", toe_xz_m=(np.nan, 0.02), timestamp_s=np.nan)
     assert all(math.isfinite(v) for v in (e.z_m, e.x_c, e.z_m_raw, e.x_c_raw, e.timestamp_s, *e.toe_xz_m))
     d = e.to_dict()
-    assert d["valid"] is False and d["reason"] == "all_zero_depth"
+    assert d["valid"] is False and d["reason"] == "nan_toe"
 
 
 def test_result_type_rejects_nan_and_inconsistent_validity():
