@@ -482,6 +482,7 @@ def _eval_group(samples, pose: str, mode: str, geometry, mount) -> list:
 
     config = PipelineConfig(mode=mode)
     out = []
+    cpu0 = time.process_time()
     t0 = time.perf_counter()
     frames = {}
     accel = []
@@ -540,6 +541,10 @@ def _eval_group(samples, pose: str, mode: str, geometry, mount) -> list:
                    z_m_raw=est.z_m_raw, z_m=est.z_m, x_c=est.x_c, x_c_raw=est.x_c_raw, fallback=bool(est.fallback),
                    toe_z_m=float(toe[1]), pose_s=t2 - t1, pipeline_s=t3 - t2)
         out.append(rec)
+    # CPU time of the whole worker process (SDK playback threads included), shared by the group
+    cpu = (time.process_time() - cpu0) / max(len(out), 1)
+    for r in out:
+        r["cpu_s"] = cpu
     return out
 
 
@@ -705,12 +710,18 @@ def evaluate(dataset: Dataset, *, mode: str = "refined", pose: str = "gt", jobs:
                             for s in dataset.samples]
     pipe = np.array([r["pipeline_s"] for _, r in rows if "pipeline_s" in r]) * 1e3
     read = np.array([r["read_s"] for _, r in rows]) * 1e3
+    cpu = np.array([r.get("cpu_s", 0.0) for _, r in rows]) * 1e3
     report["timing"] = {
         "wall_s": wall, "samples_per_s": len(rows) / wall if wall > 0 else None, "warm_up_s": warm,
         "pipeline_ms_median": float(np.median(pipe)) if pipe.size else None,
         "pipeline_ms_p99": float(np.percentile(pipe, 99)) if pipe.size else None,
         "read_ms_per_sample_median": float(np.median(read)) if read.size else None,
+        "cpu_ms_per_sample_mean": float(cpu.mean()) if cpu.size else None,
     }
+    try:
+        report["timing"]["load_average_1min"] = __import__("os").getloadavg()[0]
+    except OSError:
+        pass
     return report
 
 
@@ -754,5 +765,7 @@ def format_report(report: dict) -> str:
     if t.get("samples_per_s"):
         lines.append(f"throughput: {report['n_samples']} samples in {t['wall_s']:.2f} s = {t['samples_per_s']:.0f} "
                      f"samples/s with {report['jobs']} job(s) (after {t.get('warm_up_s', 0):.1f} s warm-up); pipeline median {t['pipeline_ms_median'] or 0:.1f} ms, "
-                     f"p99 {t['pipeline_ms_p99'] or 0:.1f} ms; reading {t['read_ms_per_sample_median'] or 0:.1f} ms/sample")
+                     f"p99 {t['pipeline_ms_p99'] or 0:.1f} ms; reading {t['read_ms_per_sample_median'] or 0:.1f} ms/sample; "
+                     f"CPU {t['cpu_ms_per_sample_mean'] or 0:.1f} ms/sample (all threads); "
+                     f"machine load {t.get('load_average_1min', float('nan')):.1f}")
     return "\n".join(lines)
