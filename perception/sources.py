@@ -825,8 +825,46 @@ def course_scene(course, toe_x_m: float, reach_m: float = 4.0):
     return Scene(tuple(boxes))
 
 
-def d435_renderer(course, intrinsics: Intrinsics, seed: int = 0, noise=None):
-    """A ``render_fn`` for :class:`SyntheticSource`: ray cast the course near the camera, D435 noise on top."""
+def strip_columns(intrinsics: Intrinsics, world_from_camera: np.ndarray, foot_y_m: float = 0.0,
+                  half_width_m: float = 0.12, reach_m: float = 2.0) -> tuple:
+    """Image columns ``[c0, c1)`` that can see the ground band ``|y - foot_y_m| <= half_width_m`` ahead.
+
+    The band (from the camera's x to ``reach_m`` ahead of it, heights 0 to 0.5 m; in late stance the
+    toe, where the pipeline's crop begins, is ahead of the thigh-mounted camera) is sampled, projected into the
+    image, and the column range of the samples in front of the camera is returned (whole width if
+    none are). A synthetic renderer ray casts only these columns.
+
+    Examples
+    --------
+    >>> from perception.leg import world_from_camera_leg
+    >>> intr = Intrinsics.d435_default()
+    >>> c0, c1 = strip_columns(intr, world_from_camera_leg(-0.2, 0.15, 0.2, (0.0, 0.0)))
+    >>> 0 <= c0 < c1 <= intr.width
+    True
+    """
+    T = np.asarray(world_from_camera, float)
+    cam = T[:3, 3]
+    xs = cam[0] + np.linspace(0.0, reach_m, 32)
+    ys = foot_y_m + np.linspace(-half_width_m, half_width_m, 5)
+    zs = np.array([0.0, 0.25, 0.5])
+    P = np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), -1).reshape(-1, 3)
+    pc = (P - cam) @ T[:3, :3]          # camera_from_world rotation = R^T
+    pc = pc[pc[:, 2] > 0.05]
+    if len(pc) == 0:
+        return 0, intrinsics.width
+    u = pc[:, 0] / pc[:, 2] * intrinsics.fx + intrinsics.ppx
+    c0 = int(np.clip(np.floor(u.min()) - 8, 0, intrinsics.width - 1))
+    c1 = int(np.clip(np.ceil(u.max()) + 8, c0 + 1, intrinsics.width))
+    return c0, c1
+
+
+def d435_renderer(course, intrinsics: Intrinsics, seed: int = 0, noise=None, foot_y_m: float = 0.0):
+    """A ``render_fn`` for :class:`SyntheticSource`: the course ray cast near the camera, D435 noise on top.
+
+    Only the columns that can see the foot's strip (:func:`strip_columns`, 12 cm either side of the
+    foot's plane, the strip being 7.5 cm) are ray cast, the rest of the frame has no depth (0): the pipeline crops those
+    pixels away anyway, and the ray cast is the costly part of a synthetic frame.
+    """
     from .camera import pixel_rays
     from .scene import raycast_depth
     from .simulator import D435Noise, apply_d435_noise
@@ -837,7 +875,11 @@ def d435_renderer(course, intrinsics: Intrinsics, seed: int = 0, noise=None):
 
     def render(world_from_camera, timestamp_s):
         scene = course_scene(course, float(world_from_camera[0, 3]))
-        exact = raycast_depth(scene, intrinsics, world_from_camera, rays=rays)
+        c0, c1 = strip_columns(intrinsics, world_from_camera, foot_y_m)
+        sub = Intrinsics(c1 - c0, intrinsics.height, intrinsics.fx, intrinsics.fy, intrinsics.ppx - c0,
+                         intrinsics.ppy, intrinsics.model, intrinsics.coeffs, intrinsics.depth_units_m)
+        exact = np.zeros((intrinsics.height, intrinsics.width))
+        exact[:, c0:c1] = raycast_depth(scene, sub, world_from_camera, rays=np.ascontiguousarray(rays[:, c0:c1]))
         return apply_d435_noise(exact, intrinsics, noise, rng).astype(np.float64) * intrinsics.depth_units_m
 
     return render

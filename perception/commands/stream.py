@@ -73,7 +73,9 @@ def register(subparsers) -> None:
     p.add_argument("--leg-timeout-ms", type=float, default=100.0,
                    help="leg states older than this give no pose: frames are not used (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="synthetic sensor-noise seed (default %(default)s)")
-    p.add_argument("--resolution", default="848x480", help="synthetic depth resolution WxH (default %(default)s)")
+    p.add_argument("--resolution", default="424x240",
+                   help="synthetic depth resolution WxH (default %(default)s, a D435 depth mode; 848x480 costs "
+                        "four times the ray casting)")
     p.add_argument("--noise", choices=("d435", "harder", "exact"), default="d435",
                    help="synthetic depth error model (perception.simulator.D435Noise; default %(default)s)")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
