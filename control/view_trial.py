@@ -30,7 +30,7 @@ from .regions import EMPTY, FULL, OK, mx_edge, mz_boundary
 from .trials import CAPTURE_BEFORE_TOE_OFF_S, TrialSpec, ground_truth_estimate, run_trial
 
 #: The hip range the regions are drawn over (the joint-space view's range), radians.
-HIP_RANGE_RAD = (math.radians(-30.0), math.radians(40.0))
+HIP_RANGE_RAD = (math.radians(-30.0), math.radians(50.0))
 KNEE_RANGE_RAD = (0.0, KNEE_MAX_RAD)
 _TASKS = {"step-over": "over", "step-on": "on", "level": "level", "over": "over", "on": "on"}
 

@@ -165,7 +165,7 @@ class SwingSeries:
 
 
 # ------------------------------------------------------------------------------------ blueprint
-def blueprint(*, sagittal_bounds_m=(-0.32, 1.45, -0.14, 0.42), joint_bounds_deg=(-36.0, 44.0, -6.0, 114.0),
+def blueprint(*, sagittal_bounds_m=(-0.32, 1.45, -0.14, 0.42), joint_bounds_deg=(-37.0, 54.0, -6.0, 114.0),
               timeline: str = TIMELINE_TIME) -> rrb.Blueprint:
     """The viewer's one blueprint: 3D over the sagittal map, joint space, time series, side by side.
 
@@ -264,7 +264,7 @@ def log_static(rec: rr.RecordingStream, intrinsics: Intrinsics | None = None, *,
                            "{:.1f}", "{:.1f}", "x (m)", "z (m)")
     rec.log("sagittal/axes/grid", grid, static=True)
     rec.log("sagittal/axes/ticks", ticks, static=True)
-    grid, ticks = _axes_2d(np.arange(-30.0, 41.0, 10.0), np.arange(0.0, 91.0, 10.0), "{:.0f}", "{:.0f}",
+    grid, ticks = _axes_2d(np.arange(-30.0, 51.0, 10.0), np.arange(0.0, 91.0, 10.0), "{:.0f}", "{:.0f}",
                            "hip theta_h (deg)", "knee theta_k (deg)")
     rec.log("joint/axes/grid", grid, static=True)
     rec.log("joint/axes/ticks", ticks, static=True)
@@ -272,7 +272,7 @@ def log_static(rec: rr.RecordingStream, intrinsics: Intrinsics | None = None, *,
     rec.log("joint/legend", rr.Points2D([[-26.0 + 33.6 * (i % 2), -111.0 + 6.0 * (i // 2)] for i in range(4)],
                                         colors=[PHASE_COLORS[k] for k in (1, 2, 3, 4)], radii=_UI(5.0),
                                         labels=legend, show_labels=True), static=True)
-    rec.log("joint/limits", rr.LineStrips2D([[[-30.0, -85.0], [40.0, -85.0]]], colors=[(255, 80, 80)],
+    rec.log("joint/limits", rr.LineStrips2D([[[-30.0, -85.0], [50.0, -85.0]]], colors=[(255, 80, 80)],
                                             radii=_UI(1.0), labels=["knee limit 85 deg"], show_labels=True),
             static=True)
     styles = {

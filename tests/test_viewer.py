@@ -273,7 +273,7 @@ def test_simulated_trial_rrd_holds_regions_trajectory_and_series(trial_run):
     assert len(polys) >= n - 1
     for poly in polys:
         assert poly.shape[1] == 2 and len(poly) > 10
-        assert np.all((poly[:, 0] >= -30 - 1e-6) & (poly[:, 0] <= 40 + 1e-6))  # degrees of hip angle
+        assert np.all((poly[:, 0] >= -30 - 1e-6) & (poly[:, 0] <= 50 + 1e-6))  # degrees of hip angle
         assert np.all((-poly[:, 1] >= -1e-6) & (-poly[:, 1] <= 85 + 1e-6))  # knee, negated for the y-down view
     # The trajectory grows; its last row holds every swing tick logged, in phase-coloured pieces.
     last = ents["/joint/trajectory"]["values"]["LineStrips2D:strips"][-1]
