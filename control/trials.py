@@ -49,7 +49,7 @@ OVER_BOX_LENGTH_M = 0.12
 ON_BOX_LENGTH_M = 0.45
 BOX_WIDTH_M = 0.40
 #: Capture time before toe-off (late stance, camera looking down) and the pipeline's latency.
-CAPTURE_BEFORE_TOE_OFF_S = 0.15
+CAPTURE_BEFORE_TOE_OFF_S = 0.25
 PERCEPTION_LATENCY_S = 0.04
 #: A landing on the ground with the knee flexed more than this would buckle under load: a failure.
 #: Stepping up onto a 16 cm box lands with the knee flexed (stair ascent; here the toe of the
@@ -226,6 +226,7 @@ class PlannerController(_TimedSwing):
         else:
             z_m, x_obs = DELTA_M, FALLBACK_X_C_M
         self.z_m, self.x_c = z_m, x_obs
+        raise_for_obstacle = usable and not est.fallback
         # Nominal hip motion: a default user (no intent) from the measured toe-off state.
         nominal = SimulatedUser(UserParams(), self.geometry, dt_s=0.005)
         while nominal.time_s < 0.0:
@@ -239,7 +240,7 @@ class PlannerController(_TimedSwing):
             th, xh, zh = nominal.hip_angle_rad, nominal.hip_x_m + dx, nominal.hip_z_m + dz
             k = float(np.interp(tau, self._tk, self._kn))
             toe_x = self.model.toe(th, k, xh, zh)[0]
-            if toe_x >= x_obs - 0.10 and tau < 0.8 * self.swing_s:
+            if raise_for_obstacle and toe_x >= x_obs - 0.10 and tau < 0.8 * self.swing_s:
                 st, b, _ = mz_boundary(th, zh, z_m, self.model)
                 if st == OK:
                     k = max(k, b + self.margin_rad)
@@ -319,8 +320,13 @@ def _visible(spec: TrialSpec, world_from_camera: np.ndarray) -> bool:
 
 
 def camera_estimate(spec: TrialSpec, world_from_camera: np.ndarray, toe_xz, rng: np.random.Generator,
-                    timestamp_s: float = 0.0, noise=True) -> ObstacleEstimate:
-    """Render the late-stance D435 frame (exact ray cast plus the D435 error model) and run the real pipeline."""
+                    timestamp_s: float = 0.0, noise=True, pipeline_mode: str = "refined") -> ObstacleEstimate:
+    """Render the late-stance D435 frame (exact ray cast plus the D435 error model) and run the real pipeline.
+
+    ``pipeline_mode`` "paper" applies the paper's rule literally (on level ground the depth noise
+    then makes z_m' exceed z_t and x_c lands on a noise step); "refined" adds the pipeline's
+    2 cm minimum obstacle height and raw-point x_c (``perception.pipeline.PipelineConfig``).
+    """
     from perception.camera import Intrinsics, pixel_rays
     from perception.pipeline import PipelineConfig, estimate_obstacle
     from perception.scene import raycast_depth
@@ -332,8 +338,31 @@ def camera_estimate(spec: TrialSpec, world_from_camera: np.ndarray, toe_xz, rng:
     if noise:
         from perception.simulator import D435Noise, apply_d435_noise
         depth = apply_d435_noise(depth, intr, D435Noise(), rng)
-    return estimate_obstacle(depth, intr, world_from_camera, toe_xz, PipelineConfig(), foot_y_m=0.0,
+    return estimate_obstacle(depth, intr, world_from_camera, toe_xz, PipelineConfig(mode=pipeline_mode), foot_y_m=0.0,
                              timestamp_s=timestamp_s)
+
+
+def capture_pose(spec: TrialSpec, geometry: LegGeometry = LegGeometry()) -> np.ndarray:
+    """``world_from_camera`` of the trial's late-stance capture (the user's stance leg at that time)."""
+    rng = np.random.default_rng([spec.seed, spec.index])
+    user = SimulatedUser(sample_params(spec.task, rng, spec.box()), geometry, stance_s=0.3)
+    th_c, k_c, a_c = _capture_state(user)
+    return world_from_camera_leg(th_c, k_c, a_c, (0.0, 0.0), 0.0, 0.0, geometry)
+
+
+def trial_estimate(spec: TrialSpec, perception: str, geometry: LegGeometry = LegGeometry(),
+                   pipeline_mode: str = "refined") -> ObstacleEstimate | None:
+    """The late-stance estimate of a trial (what :func:`run_trial` computes), reusable across controllers."""
+    T = capture_pose(spec, geometry)
+    t = -CAPTURE_BEFORE_TOE_OFF_S
+    if perception == "gt":
+        return ground_truth_estimate(spec, (0.0, 0.0), _visible(spec, T) if spec.box() is not None else False, t)
+    if perception == "camera":
+        return camera_estimate(spec, T, (0.0, 0.0), np.random.default_rng([spec.seed, spec.index, 1]), t,
+                               pipeline_mode=pipeline_mode)
+    if perception == "none":
+        return None
+    raise ValueError(f"perception: expected 'gt', 'camera' or 'none', got {perception!r}")
 
 
 # ----------------------------------------------------------------------------- geometry checks
@@ -378,7 +407,7 @@ def _min_z_over(p, q, x0, x1):
 def run_trial(spec: TrialSpec, controller="cooperative", perception: str = "gt",
               config: ControllerConfig = ControllerConfig(), geometry: LegGeometry = LegGeometry(),
               dt_s: float = 0.001, estimate: ObstacleEstimate | None = None, on_tick=None,
-              bandwidth_hz: float = 12.0, max_time_s: float = 2.0) -> TrialResult:
+              bandwidth_hz: float = 12.0, max_time_s: float = 2.0, pipeline_mode: str = "refined") -> TrialResult:
     """Run one closed-loop trial tick by tick.
 
     Parameters
@@ -409,7 +438,7 @@ def run_trial(spec: TrialSpec, controller="cooperative", perception: str = "gt",
         raise ValueError(f"perception: expected 'gt', 'camera' or 'none', got {perception!r}")
     rng = np.random.default_rng([spec.seed, spec.index])
     box = spec.box()
-    user = SimulatedUser(sample_params(spec.task, rng, box), geometry, dt_s=dt_s, stance_s=0.2)
+    user = SimulatedUser(sample_params(spec.task, rng, box), geometry, dt_s=dt_s, stance_s=0.3)
     name = controller if isinstance(controller, str) else type(controller).__name__
     ctl = make_controller(controller, config, geometry) if isinstance(controller, str) else controller
     k0, a0 = user.stance_joint_angles(user.time_s)
@@ -436,15 +465,11 @@ def run_trial(spec: TrialSpec, controller="cooperative", perception: str = "gt",
         t = user.time_s
         if not captured and t >= t_cap:
             captured = True
-            th_c, k_c, a_c = _capture_state(user)
-            T = world_from_camera_leg(th_c, k_c, a_c, (0.0, 0.0), 0.0, 0.0, geometry)
             t_p = time.perf_counter()
             if estimate is not None:
                 pending_estimate = estimate
-            elif perception == "gt":
-                pending_estimate = ground_truth_estimate(spec, (0.0, 0.0), _visible(spec, T) if box else False, t)
-            elif perception == "camera":
-                pending_estimate = camera_estimate(spec, T, (0.0, 0.0), rng, t)
+            else:
+                pending_estimate = trial_estimate(spec, perception, geometry, pipeline_mode)
             perception_ms = (time.perf_counter() - t_p) * 1e3
         if captured and not delivered and t >= t_cap + PERCEPTION_LATENCY_S:
             delivered = True
@@ -588,32 +613,49 @@ def make_trials(preset: str, seed: int) -> list:
 
 
 def _run_one(args):
-    spec, ctl, perception = args
-    return run_trial(spec, ctl, perception)
+    spec, ctl, perception, est, mode = args
+    r = run_trial(spec, ctl, perception, estimate=est, pipeline_mode=mode)
+    return r
 
 
 def run_preset(preset: str, seed: int = 0, perception: str = "gt", controllers=CONTROLLERS, jobs: int = 1,
-               progress: bool = False) -> dict:
+               progress: bool = False, pipeline_mode: str = "refined") -> dict:
     """Run every trial of a preset with every controller; returns the JSON-ready summary.
 
-    Every controller sees the same trials (same obstacle, same user draw, same seed).
+    Every controller sees the same trials (same obstacle, same user draw, same seed) and the same
+    late-stance estimate: in camera mode each trial's frame is rendered and run through the real
+    pipeline once, and that estimate goes to every controller.
     """
     for c in controllers:
         if c not in CONTROLLERS:
             raise ValueError(f"controllers: expected names from {CONTROLLERS}, got {c!r}")
     trials = make_trials(preset, seed)
-    work = [(t, c, perception) for c in controllers for t in trials]
     t0 = time.perf_counter()
+    estimates, perception_ms = {}, {}
+    for t in trials:
+        tp = time.perf_counter()
+        estimates[t.index] = trial_estimate(t, perception, pipeline_mode=pipeline_mode)
+        perception_ms[t.index] = (time.perf_counter() - tp) * 1e3
+    work = [(t, c, perception, estimates[t.index], pipeline_mode) for c in controllers for t in trials]
     if jobs > 1:
         from joblib import Parallel, delayed
         results = Parallel(n_jobs=jobs)(delayed(_run_one)(w) for w in work)
     else:
         it = work
         if progress:
+            import sys
             from tqdm import tqdm
-            it = tqdm(work, desc=f"simulate {preset}", unit="trial")
+            it = tqdm(work, desc=f"simulate {preset}", unit="trial", disable=not sys.stderr.isatty())
         results = [_run_one(w) for w in it]
-    return summarize(results, preset, seed, perception, time.perf_counter() - t0)
+    results = [replace(r, perception_ms=perception_ms[r.spec.index]) for r in results]
+    out = summarize(results, preset, seed, perception, time.perf_counter() - t0)
+    out["pipeline_mode"] = pipeline_mode if perception == "camera" else None
+    if perception != "none":
+        srcs = [estimates[t.index] for t in trials]
+        out["perception"] = perception
+        out["estimates_invalid"] = sum(1 for e in srcs if e is not None and not e.valid)
+        out["perception_ms_median"] = float(np.median(list(perception_ms.values())))
+    return out
 
 
 def summarize(results, preset: str, seed: int, perception: str, wall_s: float = 0.0) -> dict:
@@ -696,6 +738,8 @@ def register_cli(subparsers) -> None:
                         "run the real pipeline; none: no estimate (the controller's fallback)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated subset of " + ",".join(CONTROLLERS))
+    p.add_argument("--pipeline-mode", default="refined", choices=("paper", "refined"),
+                   help="camera mode: the pipeline's rule (paper: literal; refined: 2 cm minimum height, raw-point x_c)")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--json", default=None, help="write the summary (with every trial) to this file")
     p.set_defaults(func=_cli_run)
@@ -705,7 +749,8 @@ def _cli_run(args) -> int:
     ctls = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
     if args.jobs < 1:
         raise ValueError(f"--jobs: expected >= 1, got {args.jobs}")
-    summary = run_preset(args.preset, args.seed, args.perception, ctls, jobs=args.jobs, progress=args.jobs == 1)
+    summary = run_preset(args.preset, args.seed, args.perception, ctls, jobs=args.jobs, progress=args.jobs == 1,
+                         pipeline_mode=args.pipeline_mode)
     print(format_table(summary))
     if args.json:
         with open(args.json, "w") as f:

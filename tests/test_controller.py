@@ -1,0 +1,178 @@
+"""Swing controller: safety (never NaN, limits, saturation), fallbacks, state machine, phases."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from control.controller import (KNEE_MAX_RAD, STANCE, SWING, ControllerConfig, SensorReading, StateMachine,
+                                SwingController)
+from perception.obstacle import ObstacleEstimate
+
+
+def reading(t, th=-0.13, thd=2.0, xh=0.42, zh=0.88, tk=0.83, tkd=3.0, ta=-0.35, grf=0.0):
+    return SensorReading(t, th, thd, xh, zh, tk, tkd, ta, grf)
+
+
+def estimate(z_m=0.09, x_c=0.4, valid=True, toe=(0.0, 0.0)):
+    if not valid:
+        return ObstacleEstimate.invalid("all_zero_depth", toe_xz_m=toe)
+    return ObstacleEstimate(z_m=z_m, x_c=x_c, z_m_raw=z_m - 0.01, x_c_raw=x_c, fallback=False, valid=True,
+                            reason="ok", toe_xz_m=np.asarray(toe, float))
+
+
+def start_swing(c, t_est=0.05, est="default"):
+    c.step(reading(0.0, grf=600.0))
+    if est == "default":
+        est = estimate()
+    if est is not None:
+        c.set_obstacle(est, t_est)
+    return c.step(reading(0.1, grf=0.0))
+
+
+def test_estimate_used_when_fresh():
+    c = SwingController()
+    cmd = start_swing(c)
+    assert cmd.mode == SWING and c.obstacle_source == "estimate"
+    assert c.z_m == pytest.approx(0.09) and c.x_obs == pytest.approx(0.4)
+
+
+@pytest.mark.parametrize("case,source", [("missing", "missing"), ("invalid", "invalid:all_zero_depth"),
+                                         ("stale", "stale"), ("previous", "previous_stance"),
+                                         ("range", "out_of_range")])
+def test_fallback_is_level_walking_lift_off(case, source):
+    c = SwingController(ControllerConfig(obstacle_max_age_s=0.5))
+    if case == "previous":
+        # An estimate from before the current stance began (it was for the previous step).
+        c.set_obstacle(estimate(), -1.0)
+        c.step(reading(-0.9, grf=0.0))
+        c.step(reading(-0.5, grf=600.0))  # heel strike: the current stance starts
+        cmd = c.step(reading(0.1, grf=0.0))
+    else:
+        est = {"missing": None, "invalid": estimate(valid=False), "stale": estimate(),
+               "range": estimate(z_m=3.0)}[case]
+        t_est = -0.9 if case == "stale" else 0.05
+        c.step(reading(-1.0, grf=600.0))
+        if est is not None:
+            c.set_obstacle(est, t_est)
+        cmd = c.step(reading(0.1, grf=0.0))
+    assert cmd.mode == SWING
+    assert c.obstacle_source == source
+    # z_m = z_t + delta, x_c = 20 cm from the toe where it leaves the ground.
+    assert c.x_c == pytest.approx(0.20)
+    assert c.z_m == pytest.approx(c.toe_capture[1] + 0.01)
+    assert c.x_obs == pytest.approx(c.toe_capture[0] + 0.20)
+
+
+def test_non_finite_sensor_holds_last_command():
+    c = SwingController()
+    cmd = start_swing(c)
+    bad = c.step(reading(0.101, th=float("nan")))
+    assert bad.fault and bad.knee_position_rad == cmd.knee_position_rad and bad.knee_velocity_rad_s == 0.0
+    assert c.fault_count == 1
+    ok = c.step(reading(0.102))
+    assert not ok.fault and ok.mode == SWING
+
+
+finite = st.floats(-50, 50, allow_nan=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(-1.2, 1.2), st.floats(-8, 8), st.floats(-1, 2), st.floats(0.5, 1.1),
+                          st.floats(-0.1, 2.0), st.floats(-20, 20), st.floats(-0.6, 0.6),
+                          st.sampled_from([0.0, 10.0, 600.0]),
+                          st.one_of(st.just(None), st.floats(-0.5, 1.6))), min_size=5, max_size=80),
+       st.floats(0.0, 0.5), st.floats(-0.5, 2.0))
+def test_commands_always_finite_and_within_limits(rows, zm, xc):
+    cfg = ControllerConfig()
+    c = SwingController(cfg)
+    c.set_obstacle(estimate(z_m=zm, x_c=xc), 0.0)
+    t = 0.0
+    prev = None
+    for th, thd, xh, zh, tk, tkd, ta, grf, nan in rows:
+        t += 0.001
+        s = SensorReading(t, th, thd, xh, zh, tk, tkd, ta, grf if nan is None else float("inf"))
+        cmd = c.step(s)
+        for v in (cmd.knee_position_rad, cmd.knee_velocity_rad_s, cmd.ankle_position_rad, cmd.time_s):
+            assert math.isfinite(v)
+        assert 0.0 <= cmd.knee_position_rad <= KNEE_MAX_RAD
+        assert abs(cmd.knee_velocity_rad_s) <= cfg.knee_velocity_max_rad_s
+        if cmd.mode == SWING and prev is not None and prev.mode == SWING and not cmd.fault and not prev.fault:
+            # The position command is the integrated (saturated) velocity command.
+            assert abs(cmd.knee_position_rad - prev.knee_position_rad) <= cfg.knee_velocity_max_rad_s * cfg.dt_s + 1e-12
+        prev = cmd
+
+
+def test_phase_one_flexes_with_the_hip_and_blends_from_measured_velocity():
+    c = SwingController()
+    cmd = start_swing(c, est=estimate(z_m=0.17, x_c=0.4))
+    # First tick of phase one: gamma_1 = 1, the command is the measured knee velocity (+ g2 * acc * dt).
+    assert c.phase == 1
+    assert cmd.knee_velocity_rad_s == pytest.approx(3.0, abs=0.2)
+    later = None
+    for i in range(1, 40):
+        later = c.step(reading(0.1 + 0.001 * i, th=-0.13 + 0.002 * i, tk=0.83 + 0.001 * i))
+    assert later.knee_velocity_rad_s > 1.0 and c.phase == 1  # still flexing towards the 17 cm boundary
+    for i in range(40, 400):
+        later = c.step(reading(0.1 + 0.001 * i, th=-0.13 + 0.002 * i, tk=later.knee_position_rad))
+    # A 17 cm obstacle 40 cm ahead needs more than the knee has: flexion stops at the 85 deg limit.
+    assert later.knee_position_rad == pytest.approx(KNEE_MAX_RAD) and later.knee_velocity_rad_s == 0.0
+
+
+def test_phase_three_converges_to_theta_0_lean_then_mirrors_hip():
+    cfg = ControllerConfig()
+    c = SwingController(cfg)
+    start_swing(c, est=estimate(z_m=0.01, x_c=0.2))
+    th, tk = 0.5, 0.6
+    t = 0.1
+    cmd = None
+    for i in range(1500):
+        t += 0.001
+        th = min(th + 0.001, 0.6)
+        cmd = c.step(reading(t, th=th, thd=1.0 if th < 0.6 else 0.0, xh=0.6 + 0.001 * i, zh=0.93, tk=tk,
+                             tkd=0.0, ta=0.0))
+        tk = cmd.knee_position_rad  # an ideal knee
+    assert c.phase == 4
+    assert tk == pytest.approx(th - cfg.theta_0_rad, abs=math.radians(1.5))
+    assert 3 in c.phase_times_s and "saturated" in c.phase_times_s
+
+
+def test_state_machine_transitions_and_never_swallows():
+    events = []
+    sm = StateMachine(50.0, on_swing=lambda t: events.append(("swing", t)), on_stance=lambda t: events.append(("stance", t)))
+    assert sm.update(600.0, 0.0) == STANCE
+    assert sm.update(40.0, 0.1) == SWING
+    assert sm.update(45.0, 0.2) == SWING
+    assert sm.update(60.0, 0.3) == STANCE
+    assert events == [("swing", 0.1), ("stance", 0.3)]
+
+    def boom(t):
+        raise RuntimeError("transition failed")
+    sm2 = StateMachine(50.0, on_swing=boom)
+    with pytest.raises(RuntimeError, match="transition failed"):
+        sm2.update(0.0, 0.0)
+    assert sm2.state == STANCE
+
+
+def test_controller_transition_errors_propagate():
+    c = SwingController()
+    c.step(reading(0.0, grf=600.0))
+    c._plan_from_estimate = lambda *a: (_ for _ in ()).throw(RuntimeError("plan failed"))
+    with pytest.raises(RuntimeError, match="plan failed"):
+        c.step(reading(0.1, grf=0.0))
+
+
+@pytest.mark.parametrize("kw,msg", [({"dt_s": 0.0}, "dt_s"), ({"knee_max_rad": 2.0}, "knee_max_rad"),
+                                    ({"k_max": float("nan")}, "k_max"), ({"grf_threshold_n": -1.0}, "grf_threshold_n")])
+def test_config_validation(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        ControllerConfig(**kw)
+
+
+def test_set_obstacle_validation():
+    c = SwingController()
+    with pytest.raises(ValueError, match="estimate: expected an ObstacleEstimate"):
+        c.set_obstacle({"z_m": 0.1}, 0.0)
+    with pytest.raises(ValueError, match="received_at_s"):
+        c.set_obstacle(None, float("nan"))

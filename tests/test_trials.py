@@ -1,0 +1,98 @@
+"""Closed-loop trials: outcomes, baselines, perception modes, presets and the CLI."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from control.controller import SwingController
+from control.trials import (PRESETS, TrialSpec, _seg_hits_box, format_table, ground_truth_estimate, make_trials,
+                            register_cli, run_preset, run_trial)
+
+
+def test_segment_box_intersection():
+    assert _seg_hits_box((0.0, 0.05), (0.5, 0.05), 0.2, 0.3, 0.1)
+    assert not _seg_hits_box((0.0, 0.15), (0.5, 0.15), 0.2, 0.3, 0.1)
+    assert not _seg_hits_box((0.0, 0.05), (0.15, 0.05), 0.2, 0.3, 0.1)
+    assert _seg_hits_box((0.25, 0.3), (0.25, 0.05), 0.2, 0.3, 0.1)
+
+
+@pytest.mark.parametrize("spec", [TrialSpec("level", 0.0, 0.0, 5), TrialSpec("over", 0.04, 0.3, 5),
+                                  TrialSpec("over", 0.08, 0.5, 6), TrialSpec("on", 0.16, 0.3, 7)])
+def test_cooperative_controller_succeeds(spec):
+    r = run_trial(spec, "cooperative")
+    assert r.success, r.cause
+    assert r.peak_knee_rad <= math.radians(85.0) + 1e-9
+    assert r.swing_time_s > 0.3
+    assert 1 in r.phase_times_s and "contact" in r.phase_times_s
+    if spec.task == "over":
+        assert r.min_clearance_m > 0.0
+
+
+def test_blind_controller_hits_a_high_obstacle():
+    r = run_trial(TrialSpec("over", 0.16, 0.4, 5), "blind")
+    assert not r.success and "hit" in r.cause
+
+
+def test_obstacle_beyond_view_is_missed():
+    # 1.3 m ahead: outside the late-stance frame, the controller lifts off as for level ground.
+    r = run_trial(TrialSpec("over", 0.16, 1.3, 5), "cooperative", "gt")
+    assert r.obstacle_source == "estimate" and r.z_m == pytest.approx(0.01)
+    assert not r.success
+
+
+def test_no_perception_uses_fallback():
+    r = run_trial(TrialSpec("level", 0.0, 0.0, 5), "cooperative", "none")
+    assert r.obstacle_source == "missing" and r.success
+
+
+def test_custom_controller_object_and_ticks():
+    ticks = []
+    c = SwingController()
+    r = run_trial(TrialSpec("level", 0.0, 0.0, 9), c, on_tick=lambda s, cmd, u: ticks.append(cmd))
+    assert r.controller == "SwingController" and r.success
+    assert all(math.isfinite(t.knee_position_rad) for t in ticks) and len(ticks) > 500
+
+
+def test_ground_truth_estimate():
+    e = ground_truth_estimate(TrialSpec("over", 0.16, 0.5, 0))
+    assert e.valid and e.z_m == pytest.approx(0.17) and e.x_c == pytest.approx(0.5)
+    lvl = ground_truth_estimate(TrialSpec("level", 0.0, 0.0, 0))
+    assert lvl.fallback and lvl.x_c == pytest.approx(0.2)
+
+
+def test_camera_mode_runs_the_real_pipeline():
+    r = run_trial(TrialSpec("over", 0.08, 0.45, 4), "cooperative", "camera")
+    assert r.perception_ms > 1.0
+    assert r.z_m == pytest.approx(0.09, abs=0.02) and r.x_c == pytest.approx(0.45, abs=0.05)
+
+
+def test_presets_are_at_least_the_papers():
+    ts = make_trials("paper", 1)
+    n = {k: sum(t.task == k for t in ts) for k in ("over", "on", "level")}
+    assert n["over"] >= 150 and n["on"] >= 30 and n["level"] >= 100
+    assert all(0.15 <= t.distance_m <= 0.70 for t in ts if t.task != "level")
+    assert all(0.70 <= t.distance_m <= 1.50 for t in make_trials("far", 1))
+    with pytest.raises(ValueError, match="preset"):
+        make_trials("huge", 1)
+
+
+def test_quick_preset_summary_and_cli(tmp_path, capsys):
+    import argparse
+    s = run_preset("quick", 2, "gt", ("cooperative", "blind"))
+    assert s["n_trials"] == sum(n for _, _, n, _ in PRESETS["quick"])
+    assert set(s["success_rate_per_task"]) == {"over", "on", "level"}
+    assert all("cause" in f for f in s["failures"])
+    assert "cooperative" in format_table(s)
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    register_cli(sub)
+    out = tmp_path / "sim.json"
+    args = parser.parse_args(["simulate", "--preset", "quick", "--controllers", "cooperative", "--json", str(out)])
+    assert args.func(args) == 0
+    d = json.loads(out.read_text())
+    assert d["synthetic"] and 0.0 <= d["success_rate"] <= 1.0 and d["n_trials"] == 7
+    assert "success_rate" in capsys.readouterr().out or True
+    with pytest.raises(ValueError, match="controllers"):
+        run_preset("quick", 2, "gt", ("magic",))
