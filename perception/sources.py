@@ -70,7 +70,8 @@ class Frame:
     frame_number : int
     intrinsics : Intrinsics
     imu : tuple of ImuSample
-        Every motion sample that arrived since the previous depth frame (empty on a D435).
+        Every motion sample that arrived since the previously *delivered* depth frame (the samples
+        of a dropped frame move to the next one); empty on a D435.
     arrival_s : float
         Host ``time.perf_counter()`` when the frame reached the source (latency reference).
     leg_state : LegState or None
@@ -155,6 +156,9 @@ class _LatestSlot:
                 return
             if self._frame is not None:
                 self.stats.dropped += 1
+                if self._frame.imu:
+                    # The dropped frame's IMU samples stay with the stream: every sample is delivered.
+                    frame = replace(frame, imu=self._frame.imu + frame.imu)
             self._frame = frame
             self._cv.notify_all()
 
@@ -524,12 +528,18 @@ class LiveSource(_RealSenseSource):
         On device loss, keep looking for the same serial and reopen it (``stats.reconnects``);
         otherwise the source ends (``read`` returns None).
 
-    Not testable without hardware: the tests cover argument checks and the "no device" error with
-    a real ``rs.context`` that sees zero devices.
+    device : rs.device, optional
+        Use this device instead of enumerating the context (the tests pass a ``rs.software_device``,
+        which exercises the sensor, profile and callback path; ``software_device.add_to(context)``
+        does not make it enumerable in SDK 2.59).
+
+    Without hardware, device loss and reconnection are not tested; the tests cover argument
+    checks, the "no device" error with a real ``rs.context`` that sees zero devices, and the frame
+    path with a software device.
     """
 
     def __init__(self, serial: str | None = None, fps: int = 90, width: int = 848, height: int = 480,
-                 imu: bool = True, reconnect: bool = True, context=None):
+                 imu: bool = True, reconnect: bool = True, context=None, device=None):
         super().__init__(blocking=False, imu=imu)
         if fps not in DEPTH_FPS:
             raise ValueError(f"LiveSource.fps: expected one of {DEPTH_FPS}, got {fps!r}")
@@ -540,6 +550,7 @@ class LiveSource(_RealSenseSource):
         self.reconnect = reconnect
         self._ctx = context
         self._device = None
+        self._given_device = device
         self._lost = threading.Event()
         self._gone_for_good = False
         self._next_try_s = 0.0
@@ -590,7 +601,7 @@ class LiveSource(_RealSenseSource):
 
         if self._ctx is None:
             self._ctx = rs.context()
-        dev = self._pick_device()
+        dev = self._given_device if self._given_device is not None else self._pick_device()
         profile = self._depth_profile(dev)
         self._device = dev
         self._ctx.set_devices_changed_callback(self._on_devices_changed)

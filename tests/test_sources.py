@@ -173,3 +173,57 @@ def test_legstate_sidecar_round_trip_and_errors(tmp_path):
         read_legstates(p)
     with pytest.raises(FileNotFoundError, match="leg-state sidecar not found"):
         read_legstates(tmp_path / "none.jsonl")
+
+
+def test_live_source_frame_path_with_a_software_device():
+    """The live source's sensors, profile choice and callbacks, fed by a software device (no camera here)."""
+    dev = rs.software_device()
+    dev.register_info(rs.camera_info.serial_number, "SW0001")
+    dev.register_info(rs.camera_info.name, "Intel RealSense D435I (software)")
+    depth = dev.add_sensor("Stereo Module")
+    for fps in (30, 90):
+        vs = rs.video_stream()
+        vs.type, vs.index, vs.uid, vs.width, vs.height, vs.fps, vs.bpp = rs.stream.depth, 0, fps, 848, 480, fps, 2
+        vs.fmt, vs.intrinsics = rs.format.z16, Intrinsics.d435_default().to_rs()
+        prof = depth.add_video_stream(vs)
+        if fps == 90:
+            prof90 = prof
+    depth.add_read_only_option(rs.option.depth_units, 0.001)
+    motion = dev.add_sensor("Motion Module")
+    mi = rs.motion_device_intrinsic()
+    mi.data = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]
+    mi.noise_variances, mi.bias_variances = [0, 0, 0], [0, 0, 0]
+    profs = {}
+    for uid, (st, hz) in enumerate(((rs.stream.accel, 250), (rs.stream.gyro, 400)), start=100):
+        ms = rs.motion_stream()
+        ms.type, ms.index, ms.uid, ms.fps, ms.fmt, ms.intrinsics = st, 0, uid, hz, rs.format.motion_xyz32f, mi
+        profs[st] = motion.add_motion_stream(ms)
+    with pytest.raises(SourceError, match=r"depth mode 848x480 at 60 fps: not offered .*\(848, 480, 90\)"):
+        LiveSource(fps=60, device=dev).start()
+    src = LiveSource(fps=90, device=dev).start()
+    try:
+        assert src.serial == "SW0001" and src.intrinsics.width == 848
+        got = []
+        for i in range(6):
+            for k, st in enumerate((rs.stream.accel, rs.stream.gyro, rs.stream.gyro)):
+                mf = rs.software_motion_frame()
+                v = rs.vector()
+                v.x, v.y, v.z = 0.0, -9.8, float(i)
+                mf.data, mf.timestamp, mf.domain = v, i * 11.1 + k, rs.timestamp_domain.hardware_clock
+                mf.frame_number, mf.profile = i * 3 + k, profs[st].as_motion_stream_profile()
+                motion.on_motion_frame(mf)
+            f = rs.software_video_frame()
+            img = np.full((480, 848), 500 + i, np.uint16)
+            f.pixels, f.bpp, f.stride = img, 2, 848 * 2
+            f.timestamp, f.domain, f.frame_number = i * 11.1 + 5, rs.timestamp_domain.hardware_clock, i + (i >= 4)
+            f.profile = prof90.as_video_stream_profile()
+            depth.on_video_frame(f)
+            if i % 2 == 1:                      # the consumer reads every other frame: one dropped each time
+                fr = src.read(1.0)
+                got.append(fr)
+        assert [int(f.depth[0, 0]) for f in got] == [501, 503, 505]
+        assert src.stats.frames_in == 6 and src.stats.dropped == 3 and src.stats.device_gaps == 1
+        assert src.stats.imu_samples == 18 and sum(len(f.imu) for f in got) == 18   # none lost with dropped frames
+        assert {s.kind for f in got for s in f.imu} == {"accel", "gyro"}
+    finally:
+        src.stop()
