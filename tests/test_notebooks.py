@@ -17,10 +17,6 @@ EXPECTED = ("perception_walkthrough.ipynb", "dataset_evaluation.ipynb", "swing_p
 CELL_TIMEOUT_S = 120
 
 
-def _present():
-    return sorted(p.name for p in NOTEBOOKS.glob("*.ipynb"))
-
-
 def _execute(path: Path):
     from jupyter_client.kernelspec import NATIVE_KERNEL_NAME
     from nbclient import NotebookClient
@@ -34,7 +30,12 @@ def _execute(path: Path):
     return nb
 
 
-@pytest.mark.parametrize("name", [n for n in EXPECTED if (NOTEBOOKS / n).exists()])
+def test_expected_notebooks_exist():
+    missing = [n for n in EXPECTED if not (NOTEBOOKS / n).is_file()]
+    assert not missing, f"notebooks missing from {NOTEBOOKS}: {missing}"
+
+
+@pytest.mark.parametrize("name", EXPECTED)
 def test_notebook_runs_with_a_real_kernel(name):
     path = NOTEBOOKS / name
     text = path.read_text()
