@@ -429,14 +429,15 @@ def _pose_for(sample: Sample, pose: str, depth, intr, accel, ts, geometry, mount
     return T_acc, np.array([toe_w[0], toe_w[2]]), float(toe_w[1])
 
 
-def _accel_ground_pose(accel_camera, points_camera, toe_camera, max_tilt_rad: float = math.radians(20.0),
+def _accel_ground_pose(accel_camera, points_camera, toe_camera, max_tilt_rad: float = math.radians(30.0),
                        max_toe_offset_m: float = 0.05) -> np.ndarray:
     """Camera pose from the accelerometer and the ground plane that the stance toe stands on.
 
     During late stance the thigh accelerates (knee flexing, thigh swinging forward), so one
-    accelerometer sample is off the gravity direction by several degrees (about 12 deg in the
-    simulator, which moves the camera as the late-stance leg model does). The accelerometer is
-    therefore used only to pick planes within ``max_tilt_rad`` of its up direction; of up to three
+    accelerometer sample is off the gravity direction by several degrees (10 to 20 deg in the
+    simulator, which moves the camera as the late-stance leg model does; a motion acceleration of
+    up to g/2 tilts it by up to 30 deg). The accelerometer is therefore used only to pick planes
+    within ``max_tilt_rad`` of its up direction; of up to three
     such RANSAC planes (:func:`perception.transform.fit_ground_plane`), the one passing nearest the
     toe (placed by the leg model) is the ground, and its normal gives pitch and roll, its distance
     the height. World x is the optical axis projected on the ground (yaw is unobservable).
