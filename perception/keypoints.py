@@ -17,7 +17,7 @@ Verbeek 2003) into key points; sorted by x they form the elevation map. Here:
   one at a time, each new centre starts at the sample that maximises the guaranteed error
   reduction ``b_n = sum_j w_j max(d_j - |x_n - x_j|^2, 0)``, then all centres are refined with K-means.
 
-Defaults (``n_clusters=12``, ``bin_m=0.005``) come from ``tools/tune_keypoints.py`` run on
+Defaults (``n_clusters=24``, ``bin_m=0.005``) come from ``tools/tune_keypoints.py`` run on
 synthetic scenes and seeds that the tests do not use; the figures are in ``docs/perception.md``.
 """
 
@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
-#: Default number of key points (the notes' 12 clusters; justified in docs/perception.md).
-N_CLUSTERS = 12
+#: Default number of key points (measured in docs/perception.md: 24 beats the notes' 12 in paper mode).
+N_CLUSTERS = 24
 #: Default pre-binning cell (metres) in x and z.
 BIN_M = 0.005
 
