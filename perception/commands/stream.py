@@ -29,6 +29,7 @@ dropped by the source (only the newest is kept) and counted.
 from __future__ import annotations
 
 import bisect
+import gc
 import json
 import math
 import signal
@@ -360,6 +361,10 @@ class StreamSession:
         self.source.start()
         if warm_up:
             self.warm_up(getattr(self.source, "intrinsics", None))
+            # Objects that live for the whole session (modules, caches) leave the garbage collector's
+            # generations, so its full collections stay short during the loop.
+            gc.collect()
+            gc.freeze()
             # A frame that arrived during the warm-up is old now: drop it (counted) rather than report
             # the warm-up as latency. Playback as fast as possible waited for us and keeps it.
             slot = getattr(self.source, "_slot", None)
