@@ -42,7 +42,7 @@ def test_make_then_eval_with_json(tmp_path, capsys):
 def test_eval_goes_on_past_a_corrupt_recording(tmp_path, capsys):
     out = tmp_path / "d"
     _run(["make-dataset", str(out), "--n", "4", "--seed", "2", "--frames", "2", "--samples-per-recording", "1",
-          "--resolution", "424x240", "--format", "bag", "--jobs", "2", "--no-progress"])
+          "--resolution", "424x240", "--format", "bag", "--no-progress"])
     doc = json.loads((out / "dataset.json").read_text())
     victim = out / doc["samples"][1]["recording"]
     victim.write_bytes(victim.read_bytes()[:2000])
