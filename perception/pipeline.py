@@ -19,6 +19,7 @@ Wrong shapes or dtypes are programming errors and raise ValueError.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, replace
@@ -133,12 +134,23 @@ class PipelineConfig:
         self.limits()
         self.extraction()
 
-    def limits(self) -> StripLimits:
+    # cached: the configs are frozen, and building them per frame costs tens of microseconds
+    @functools.cached_property
+    def _limits(self) -> StripLimits:
         return StripLimits(self.strip_width_m, self.x_min_ahead_m, self.x_max_ahead_m, self.z_min_m, self.z_max_m)
 
-    def extraction(self) -> ExtractionConfig:
+    @functools.cached_property
+    def _extraction(self) -> ExtractionConfig:
         return ExtractionConfig(mode=self.mode, delta_m=self.delta_m, fallback_x_c_m=self.fallback_x_c_m,
                                 min_obstacle_height_m=self.min_obstacle_height_m, rise_min_m=self.rise_min_m)
+
+    def limits(self) -> StripLimits:
+        """The strip and range limits as :class:`perception.crop.StripLimits`."""
+        return self._limits
+
+    def extraction(self) -> ExtractionConfig:
+        """The obstacle-rule parameters as :class:`perception.obstacle.ExtractionConfig`."""
+        return self._extraction
 
 
 _RAYS_BY_ID: dict = {}
