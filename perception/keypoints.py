@@ -105,27 +105,37 @@ def quantile_init(samples: np.ndarray, weights: np.ndarray, k: int) -> np.ndarra
     return samples[idx]
 
 
-def _lloyd_numpy(x: np.ndarray, w: np.ndarray, centres: np.ndarray, max_iter: int = 100, tol: float = 1e-10):
-    """Weighted Lloyd iterations; returns (centres, labels, inertia). Empty clusters keep their centre."""
-    c = centres.copy()
+def _lloyd_numpy(x: np.ndarray, w: np.ndarray, centres: np.ndarray, max_iter: int = 100, tol: float = 1e-4):
+    """Weighted Lloyd iterations with scikit-learn's stopping rule; returns (centres, labels, inertia).
+
+    Stops when the labels no longer change, or when the summed squared centre shift falls below
+    ``tol`` times the mean per-feature variance of x (as ``sklearn.cluster.KMeans``). Empty
+    clusters keep their centre.
+    """
+    c = np.array(centres, dtype=np.float64)
+    x0, x1 = np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1])
+    tol_abs = tol * float(np.mean(np.var(x, axis=0)))
+    k = len(c)
+    lab_old = None
     for _ in range(max_iter):
-        d2 = ((x[:, None, :] - c[None, :, :]) ** 2).sum(axis=2)
+        d2 = (x0[:, None] - c[None, :, 0]) ** 2 + (x1[:, None] - c[None, :, 1]) ** 2
         lab = d2.argmin(axis=1)
-        k = len(c)
-        sw = np.bincount(lab, weights=w, minlength=k)
-        nx = np.bincount(lab, weights=w * x[:, 0], minlength=k)
-        nzz = np.bincount(lab, weights=w * x[:, 1], minlength=k)
-        new = c.copy()
-        ok = sw > 0
-        new[ok, 0] = nx[ok] / sw[ok]
-        new[ok, 1] = nzz[ok] / sw[ok]
-        shift = ((new - c) ** 2).sum()
-        c = new
-        if shift <= tol:
+        if lab_old is not None and np.array_equal(lab, lab_old):
             break
-    d2 = ((x[:, None, :] - c[None, :, :]) ** 2).sum(axis=2)
+        sw = np.bincount(lab, weights=w, minlength=k)
+        ok = sw > 0
+        new = c.copy()
+        new[ok, 0] = np.bincount(lab, weights=w * x0, minlength=k)[ok] / sw[ok]
+        new[ok, 1] = np.bincount(lab, weights=w * x1, minlength=k)[ok] / sw[ok]
+        shift = float(((new - c) ** 2).sum())
+        c, lab_old = new, lab
+        if shift <= tol_abs:
+            break
+    # labels and inertia of the final centres
+    d2 = (x0[:, None] - c[None, :, 0]) ** 2 + (x1[:, None] - c[None, :, 1]) ** 2
     lab = d2.argmin(axis=1)
-    return c, lab, float((w * d2[np.arange(len(x)), lab]).sum())
+    inertia = float((w * d2[np.arange(len(x)), lab]).sum())
+    return c, lab, inertia
 
 
 _CONTROLLER = None
