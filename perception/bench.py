@@ -163,18 +163,21 @@ def run_perception_benchmark(quick: bool = False, seed: int = 1, repeats: int | 
         results = {name: [] for name in variants}
         timings = {name: [] for name in variants}
         wall = {name: [] for name in variants}
-        ref_t, ref_wall, ref_est = [], [], []
+        cpu = {name: [] for name in variants}
+        ref_t, ref_wall, ref_cpu, ref_est = [], [], [], []
         for i, f in enumerate(frames):
             for name, cfg in variants.items():
                 for _ in range(repeats):
-                    t = time.perf_counter()
+                    c, t = time.thread_time(), time.perf_counter()
                     e = estimate_obstacle(f.depth, intr, f.world_from_camera, f.toe_xz_m, cfg, rays=br)
                     wall[name].append((time.perf_counter() - t) * 1e3)
+                    cpu[name].append((time.thread_time() - c) * 1e3)
                     timings[name].append(e.timings_ms)
                 results[name].append(e)
-            t = time.perf_counter()
+            c, t = time.thread_time(), time.perf_counter()
             er, tr = reference_estimate(f.depth, intr, f.world_from_camera, f.toe_xz_m)
             ref_wall.append((time.perf_counter() - t) * 1e3)
+            ref_cpu.append((time.thread_time() - c) * 1e3)
             ref_t.append(tr)
             ref_est.append((er, reference_extract_refined(er, f, intr)))
             if progress:
@@ -186,9 +189,14 @@ def run_perception_benchmark(quick: bool = False, seed: int = 1, repeats: int | 
         "pipeline_median_ms": pipe["median_ms"], "pipeline_p99_ms": pipe["p99_ms"],
         "reference_median_ms": ref["median_ms"], "reference_p99_ms": ref["p99_ms"],
         "speedup": ref["median_ms"] / pipe["median_ms"],
+        # CPU time of the calling thread: what the work costs when other processes share the cores
+        "pipeline_cpu_median_ms": float(np.median(cpu["paper"])), "pipeline_cpu_p99_ms": float(np.percentile(cpu["paper"], 99)),
+        "reference_cpu_median_ms": float(np.median(ref_cpu)),
+        "speedup_cpu": float(np.median(ref_cpu) / np.median(cpu["paper"])),
         "pipeline_config": "paper mode, scikit-learn KMeans (the default PipelineConfig)",
         "stages": {"pipeline": _stage_table(timings["paper"]), "reference": _stage_table(ref_t)},
         "variants": {name: {**_stats(wall[name]), "speedup": ref["median_ms"] / float(np.median(wall[name])),
+                            "cpu_median_ms": float(np.median(cpu[name])),
                             "stages": _stage_table(timings[name])} for name in variants},
     })
     acc = {}
@@ -252,16 +260,18 @@ def format_report(perception: dict, others: dict | None = None) -> str:
              f"  pipeline  median {p['pipeline_median_ms']:.3f} ms  p99 {p['pipeline_p99_ms']:.3f} ms  ({p['pipeline_config']})",
              f"  reference median {p['reference_median_ms']:.2f} ms  p99 {p['reference_p99_ms']:.2f} ms  "
              f"(Open3D create_from_depth_image + transform + crop, KMeans on all points)",
-             f"  speed-up  {p['speedup']:.1f}x", "", "  stage         pipeline median / p99 ms   reference median / p99 ms"]
+             f"  speed-up  {p['speedup']:.1f}x",
+             f"  thread CPU time: pipeline median {p['pipeline_cpu_median_ms']:.3f} ms  p99 {p['pipeline_cpu_p99_ms']:.3f} ms, "
+             f"reference median {p['reference_cpu_median_ms']:.2f} ms, ratio {p['speedup_cpu']:.1f}x", "", "  stage         pipeline median / p99 ms   reference median / p99 ms"]
     ps, rs = p["stages"]["pipeline"], p["stages"]["reference"]
     for k in list(ps) + [k for k in rs if k not in ps]:
         a = f"{ps[k]['median_ms']:8.3f} / {ps[k]['p99_ms']:7.3f}" if k in ps else " " * 18
         b = f"{rs[k]['median_ms']:8.3f} / {rs[k]['p99_ms']:7.3f}" if k in rs else ""
         lines.append(f"  {k:<12}  {a}          {b}")
-    lines += ["", "  variant                 median ms   p99 ms   speed-up   max|dz_m| mm   max|dx_c| mm (vs reference, noise-free)"]
+    lines += ["", "  variant                 median ms   p99 ms   cpu ms   speed-up   max|dz_m| mm   max|dx_c| mm (vs reference, noise-free)"]
     for name, v in p["variants"].items():
         a = p["accuracy_vs_reference_noise_free"][name]
-        lines.append(f"  {name:<22}  {v['median_ms']:8.3f}  {v['p99_ms']:7.3f}   {v['speedup']:7.1f}x   "
+        lines.append(f"  {name:<22}  {v['median_ms']:8.3f}  {v['p99_ms']:7.3f}  {v['cpu_median_ms']:7.3f}   {v['speedup']:7.1f}x   "
                      f"{a['max_abs_dz_m_mm']:10.2f}   {a['max_abs_dx_c_mm']:10.2f}")
     for name, figs in (others or {}).items():
         lines += ["", f"{name} benchmark"]
