@@ -210,3 +210,15 @@ def test_config_checks():
     with pytest.raises(ValueError, match="pixel_stride"):
         PipelineConfig(pixel_stride=3)
     assert PipelineConfig().min_obstacle_height_m == 0.0
+
+
+def test_nan_and_inf_pixels_in_a_float_image_are_no_data():
+    depth = depth_of([Box.on_ground(0.5, 0.3, 0.4, 0.08)])
+    bad = depth.copy()
+    bad[::7, ::5] = np.nan
+    bad[3::11, ::3] = np.inf
+    bad[5::13, ::2] = -1.0
+    a = estimate_obstacle(depth, INTR, T_LATE, (0.0, 0.0), REFINED)
+    b = estimate_obstacle(bad, INTR, T_LATE, (0.0, 0.0), REFINED)
+    assert b.valid and b.n_points["cropped"] < a.n_points["cropped"]
+    assert abs(b.x_c - a.x_c) < 0.002 and abs(b.z_m - a.z_m) < 0.002
