@@ -309,3 +309,88 @@ def test_region_polygons_agree_with_forward_kinematics():
             # Interior points of the outline (vertical midpoints of the hatch) lie in the region.
             for (x0, y0), (x1, y1) in viewer.hatch_polygon(poly, math.radians(2.0)):
                 assert inside(x0, 0.5 * (y0 + y1)), (x0, y0, y1)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A synthetic D435i recording (.db3 via the SDK's recorder, and .bag) with its leg-state sidecar."""
+    from perception.camera import Intrinsics
+    from perception.recording import write_recording
+    from perception.scene import Box, Scene
+    from perception.simulator import LateStanceMotion, Scenario, simulate_trial
+    from perception.sources import legstates_path, write_legstates
+
+    d = tmp_path_factory.mktemp("view_rec")
+    motion = LateStanceMotion()
+    box = Box.on_ground(0.45, 0.2, 0.5, 0.08)
+    trial = simulate_trial(Scenario(Scene((box,)), motion, "step_over", box, "box"), np.random.default_rng(5),
+                           n_frames=3, intrinsics=Intrinsics.d435_default(424, 240))
+    frames = [(f.timestamp_s, f.depth_counts) for f in trial.frames]
+    paths = {}
+    for suffix in (".db3", ".bag"):
+        p = write_recording(d / f"walk{suffix}", trial.intrinsics, frames, trial.accel, trial.gyro)
+        write_legstates(legstates_path(p), [f.leg_measured for f in trial.frames])
+        paths[suffix] = p
+    return paths
+
+
+@pytest.mark.parametrize("suffix,pose", [(".db3", "legstates"), (".bag", "accel")])
+def test_recording_with_a_pose_source_verifies_and_reads_back(recorded, tmp_path, suffix, pose, capsys):
+    out = tmp_path / "rec.rrd"
+    argv = [str(recorded[suffix]), "--save", str(out)] + ([] if pose == "legstates" else ["--pose", pose])
+    assert view_cmd.run(_parse(argv)) == 0
+    assert "frames 3, invalid 0" in capsys.readouterr().out
+    viewer.verify_rrd(out)
+    summary = viewer.read_rrd(out)
+    ents = summary["entities"]
+    for p in ("/world/camera", "/world/camera/depth", "/world/strip", "/sagittal/points", "/sagittal/keypoints"):
+        assert {"frame", "time"} <= ents[p]["timelines"], p
+        assert ents[p]["rows"] >= 3, p
+    z_raw = [-s[0][0, 1] for s in _positions(ents["/sagittal/z_m_raw"], "LineStrips2D:strips")]
+    assert len(z_raw) == 3 and all(abs(z - 0.08) < 0.02 for z in z_raw), z_raw
+    if pose == "legstates":  # the leg's chain and joint-space point come with the leg states
+        assert ents["/world/leg/toe"]["rows"] == 3 and ents["/joint/p"]["rows"] == 3
+    assert ents["/series/height/z_m"]["components"]["Scalars:scalars"].count(1) == 3
+    assert ("2D", viewer.VIEW_SAGITTAL, "sagittal") in summary["views"]
+
+
+def test_recording_without_leg_states_says_where_it_looked(recorded, tmp_path):
+    from perception.sources import legstates_path
+
+    lonely = tmp_path / "lonely.db3"
+    shutil.copy(recorded[".db3"], lonely)
+    with pytest.raises(FileNotFoundError, match="leg-state sidecar not found: .*lonely.db3.legstates.jsonl"):
+        view_cmd.run(_parse([str(lonely), "--save", str(tmp_path / "x.rrd")]))
+    assert not legstates_path(lonely).exists()
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_serve_hosts_the_web_viewer_on_loopback(box_run):
+    import subprocess
+    import time
+    import urllib.request
+
+    path, _, _ = box_run
+    web, grpc = _free_port(), _free_port()
+    cmd = viewer.serve_command(path, web_port=web, grpc_port=grpc)
+    assert cmd[cmd.index("--bind") + 1] == "127.0.0.1"
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline, status = time.monotonic() + 60, None
+        while time.monotonic() < deadline and status is None:
+            try:
+                status = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=2).status
+            except OSError:
+                assert proc.poll() is None, "rerun --web-viewer exited"
+                time.sleep(0.5)
+        assert status == 200
+    finally:
+        proc.terminate()
+        proc.wait(10)

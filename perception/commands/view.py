@@ -65,8 +65,11 @@ def register(subparsers) -> None:
     out.add_argument("--serve", action="store_true", help="serve the web viewer (blocks until Ctrl-C)")
     out.add_argument("--bind", default="127.0.0.1", help="address --serve listens on (default loopback)")
     out.add_argument("--web-port", type=int, default=9090, help="web viewer port for --serve (default 9090)")
+    out.add_argument("--grpc-port", type=int, default=9876, help="data port the web viewer connects to (default 9876)")
     out.add_argument("--screenshot", metavar="FILE.png", help="render the saved recording to a PNG")
     out.add_argument("--window-size", default="1600x900", help="screenshot window, logical points (default 1600x900)")
+    out.add_argument("--screenshot-width", type=int, default=None, metavar="PX",
+                     help="downscale the screenshot to at most PX pixels wide (the viewer renders at its scale factor)")
     p.set_defaults(func=run)
 
 
@@ -192,7 +195,7 @@ def _pose_source(args, recording):
     """``(timestamp_s, depth, intrinsics) -> (world_from_camera, toe_xz, foot_y, leg_state or None)``."""
     import numpy as np
 
-    from ..camera import pixel_rays
+    from ..leg import CameraMount, LegGeometry
     from ..transform import load_pose_json, world_from_camera_from_accel, world_from_camera_from_leg
 
     toe_default = tuple(args.toe) if args.toe is not None else (0.0, 0.0)
@@ -212,17 +215,29 @@ def _pose_source(args, recording):
             return (world_from_camera_from_leg(s), (s.toe_x_m, s.toe_z_m), s.foot_y_m, s)
         return pose
     if args.pose == "accel":
-        acc = recording.accel_array
-        if len(acc) == 0:
+        from .. import dataset as ds
+        from ..sources import legstates_path, read_legstates
+
+        if not recording.accel:
             raise CommandError(f"--pose accel: {recording.path} has no accelerometer samples (a D435, not a D435i?)")
+        # As `stepsight eval --pose accel` (perception.dataset): the accelerometer averaged over a short
+        # window picks the ground plane near the toe, whose normal and distance give the pose; the
+        # toe's place relative to the camera comes from the leg states (the accelerometer cannot see it).
+        side = legstates_path(recording.path)
+        states = read_legstates(side) if side.exists() else []
+        ts = np.array([s.timestamp_s for s in states])
 
         def pose(t, depth, intr):
-            i = int(np.argmin(np.abs(acc[:, 0] - t)))
-            d = depth.astype(np.float64) * intr.depth_units_m
-            ok = d > 0
-            pc = pixel_rays(intr)[ok][::16] * d[ok][::16, None]
-            return world_from_camera_from_accel(acc[i, 1:], pc), toe_default, foot_default, None
+            a = ds._accel_at(recording.accel, t)
+            if not states:  # no leg: the accelerometer's tilt alone (off by the leg's motion in late stance)
+                return world_from_camera_from_accel(a, ds._ground_points(depth, intr)), toe_default, foot_default, None
+            s = states[max(int(np.searchsorted(ts, t, side="right")) - 1, 0)]
+            probe = ds.Sample(id=str(t), label=ds.Label("level", False, 0.0, 0.0, 0.0, 0.0, False),
+                              toe_m=(s.toe_x_m, s.toe_z_m), foot_y_m=s.foot_y_m, leg=s)
+            T, toe, foot_y = ds._pose_for(probe, "accel", depth, intr, recording.accel, t, LegGeometry(), CameraMount())
+            return T, (float(toe[0]), float(toe[1])), float(foot_y), None
         return pose
+
     path = Path(args.pose)
     if not path.exists():
         raise CommandError(f"--pose: expected 'legstates', 'accel' or a pose JSON file, got {args.pose!r} "
@@ -239,14 +254,24 @@ def log_recording(rec, path, args, config=None) -> dict:
 
     n = max(int(args.limit), 1)
     recording = read_recording(path, frames=range(args.first, args.first + n))
-    if not recording.depth_frames:
-        raise CommandError(f"{path}: no depth frames in the requested range (first {args.first}, limit {n})")
+    chosen = range(args.first, min(args.first + n, len(recording.depth_frames)))
+    if len(chosen) == 0:
+        raise CommandError(f"{path}: no depth frames from index {args.first} "
+                           f"({len(recording.depth_frames)} in the recording)")
     pose = _pose_source(args, recording)
     viewer.log_static(rec, recording.intrinsics)
+    viewer.log_text(rec, "log/recording", f"{path} ({recording.device_name}), {len(recording.depth_frames)} frames, "
+                                          f"pose {args.pose}")
     t0 = recording.depth_frames[0][0]
     shown, invalid = 0, 0
-    for number, (t, depth) in zip(recording.depth_frame_numbers, recording.depth_frames):
-        viewer.set_time(rec, frame=int(number), time_s=float(t - t0))
+    for idx in chosen:
+        number = recording.depth_frame_numbers[idx]
+        t, depth = recording.depth_frames[idx]
+        viewer.set_time(rec, frame=int(idx), time_s=float(t - t0))
+        if depth is None:  # the SDK delivered the timestamp but not the image
+            viewer.log_text(rec, "log/estimate", f"frame {number}: no image")
+            invalid += 1
+            continue
         try:
             T, toe, foot_y, state = pose(t, depth, recording.intrinsics)
         except ValueError as e:  # no ground plane, bad pose file: reported on the frame, not fatal
@@ -378,8 +403,9 @@ def run(args) -> int:
         raise CommandError("give exactly one input: a recording or dataset path, --simulate, or --box HEIGHT_M DISTANCE_M")
     if args.limit < 1 or args.first < 0:
         raise CommandError(f"--first must be >= 0 and --limit >= 1, got {args.first} and {args.limit}")
-    if args.serve and not 0 < args.web_port < 65536:
-        raise CommandError(f"--web-port: expected 1 to 65535, got {args.web_port}")
+    for name in ("web_port", "grpc_port"):
+        if args.serve and not 0 < getattr(args, name) < 65536:
+            raise CommandError(f"--{name.replace('_', '-')}: expected 1 to 65535, got {getattr(args, name)}")
     config = PipelineConfig(mode=args.mode)
 
     save_path = Path(args.save) if args.save else None
@@ -424,7 +450,10 @@ def run(args) -> int:
           + ", ".join(f"{k} {v}" for k, v in info.items()))
 
     if args.screenshot:
-        png = viewer.screenshot(save_path, args.screenshot, window_size=args.window_size)
+        if args.screenshot_width is not None and args.screenshot_width < 100:
+            raise CommandError(f"--screenshot-width: expected at least 100 px, got {args.screenshot_width}")
+        png = viewer.screenshot(save_path, args.screenshot, window_size=args.window_size,
+                                max_width_px=args.screenshot_width)
         print(f"stepsight view: screenshot {png}")
     if want_spawn:
         if display:
@@ -438,8 +467,10 @@ def run(args) -> int:
     if args.serve:
         import subprocess
 
-        cmd = viewer.serve_command(save_path, bind=args.bind, web_port=args.web_port)
-        print(f"stepsight view: serving {save_path} at http://{args.bind}:{args.web_port} (Ctrl-C stops)")
+        cmd = viewer.serve_command(save_path, bind=args.bind, web_port=args.web_port, grpc_port=args.grpc_port)
+        host = "localhost" if args.bind in ("127.0.0.1", "::1", "localhost") else args.bind
+        print(f"stepsight view: serving {save_path}: open http://{host}:{args.web_port}/?url=rerun%2Bhttp%3A%2F%2F"
+              f"{host}%3A{args.grpc_port}%2Fproxy (Ctrl-C stops)")
         sys.stdout.flush()
         try:
             return subprocess.call(cmd)
