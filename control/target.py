@@ -395,7 +395,11 @@ class TargetSession:
                 before = [t for t, _ in ctl.received if t_off is None or t <= t_off]
                 s.per_step.append({"estimates_before_toe_off": len(before), "estimates_after_toe_off": len(ctl.received) - len(before),
                                    "last_estimate_lead_ms": (t_off - before[-1]) * 1e3 if before and t_off is not None else None,
-                                   "first_estimate_s": ctl.received[0][0] if ctl.received else None, "toe_off_s": t_off})
+                                   "first_estimate_s": ctl.received[0][0] if ctl.received else None, "toe_off_s": t_off,
+                                   "last_estimate": None if not before else {
+                                       "z_m": ctl.received[len(before) - 1][1].z_m, "x_c": ctl.received[len(before) - 1][1].x_c,
+                                       "valid": ctl.received[len(before) - 1][1].valid,
+                                       "frame_timestamp_s": ctl.received[len(before) - 1][1].timestamp_s}})
                 s.steps_with_estimate += int(r.obstacle_source == "estimate")
                 if self.out is not None:
                     self.out.write(f"step {k:3d} {spec.task:5s} h {spec.height_m * 100:4.1f} cm d {spec.distance_m * 100:5.1f} cm: "

@@ -836,61 +836,74 @@ def course_scene(course, toe_x_m: float, reach_m: float = 4.0):
     return Scene(tuple(boxes))
 
 
-def strip_columns(intrinsics: Intrinsics, world_from_camera: np.ndarray, foot_y_m: float = 0.0,
-                  half_width_m: float = 0.12, reach_m: float = 2.0) -> tuple:
-    """Image columns ``[c0, c1)`` that can see the ground band ``|y - foot_y_m| <= half_width_m`` ahead.
+def _raycast_rays(scene, intrinsics: Intrinsics, world_from_camera, rays: np.ndarray) -> np.ndarray:
+    """Ray cast an arbitrary (N, 3) set of unit-z rays: :func:`raycast_depth` on an N x 1 "image"."""
+    from .scene import raycast_depth
 
-    The band (from the camera's x to ``reach_m`` ahead of it, heights 0 to 0.5 m; in late stance the
-    toe, where the pipeline's crop begins, is ahead of the thigh-mounted camera) is sampled, projected into the
-    image, and the column range of the samples in front of the camera is returned (whole width if
-    none are). A synthetic renderer ray casts only these columns.
+    n = len(rays)
+    if n == 0:
+        return np.zeros(0)
+    line = Intrinsics(n, 1, intrinsics.fx, intrinsics.fy, intrinsics.ppx, intrinsics.ppy, intrinsics.model,
+                      intrinsics.coeffs, intrinsics.depth_units_m)
+    return raycast_depth(scene, line, world_from_camera, rays=rays.reshape(1, n, 3)).reshape(n)
+
+
+def strip_block_mask(scene, intrinsics: Intrinsics, world_from_camera, foot_y_m: float = 0.0,
+                     half_width_m: float = 0.2, block_px: int = 8, rays=None) -> np.ndarray:
+    """Which ``block_px`` blocks of the image can hold points of the foot's strip.
+
+    Each block's centre ray is cast; a block is kept when its centre lands within ``half_width_m``
+    of the foot's plane (the strip is 7.5 cm either side; the margin covers the block's extent and
+    the box faces beside the centre). Returns (H // block_px, W // block_px) bool.
 
     Examples
     --------
+    >>> from perception.scene import Scene
     >>> from perception.leg import world_from_camera_leg
     >>> intr = Intrinsics.d435_default()
-    >>> c0, c1 = strip_columns(intr, world_from_camera_leg(-0.2, 0.15, 0.2, (0.0, 0.0)))
-    >>> 0 <= c0 < c1 <= intr.width
-    True
-    """
-    T = np.asarray(world_from_camera, float)
-    cam = T[:3, 3]
-    xs = cam[0] + np.linspace(0.0, reach_m, 32)
-    ys = foot_y_m + np.linspace(-half_width_m, half_width_m, 5)
-    zs = np.array([0.0, 0.25, 0.5])
-    P = np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), -1).reshape(-1, 3)
-    pc = (P - cam) @ T[:3, :3]          # camera_from_world rotation = R^T
-    pc = pc[pc[:, 2] > 0.05]
-    if len(pc) == 0:
-        return 0, intrinsics.width
-    u = pc[:, 0] / pc[:, 2] * intrinsics.fx + intrinsics.ppx
-    c0 = int(np.clip(np.floor(u.min()) - 8, 0, intrinsics.width - 1))
-    c1 = int(np.clip(np.ceil(u.max()) + 8, c0 + 1, intrinsics.width))
-    return c0, c1
-
-
-def d435_renderer(course, intrinsics: Intrinsics, seed: int = 0, noise=None, foot_y_m: float = 0.0):
-    """A ``render_fn`` for :class:`SyntheticSource`: the course ray cast near the camera, D435 noise on top.
-
-    Only the columns that can see the foot's strip (:func:`strip_columns`, 12 cm either side of the
-    foot's plane, the strip being 7.5 cm) are ray cast, the rest of the frame has no depth (0): the pipeline crops those
-    pixels away anyway, and the ray cast is the costly part of a synthetic frame.
+    >>> m = strip_block_mask(Scene(), intr, world_from_camera_leg(-0.3, 0.1, -0.1, (0.0, 0.0)))
+    >>> m.shape, 0.05 < float(m.mean()) < 0.6
+    ((60, 106), True)
     """
     from .camera import pixel_rays
-    from .scene import raycast_depth
+
+    rays = pixel_rays(intrinsics) if rays is None else rays
+    H, W = intrinsics.height // block_px, intrinsics.width // block_px
+    c = block_px // 2
+    centres = rays[c:H * block_px:block_px, c:W * block_px:block_px].reshape(-1, 3)
+    T = np.asarray(world_from_camera, float)
+    t = _raycast_rays(scene, intrinsics, T, centres)
+    y = T[1, 3] + (centres @ T[:3, :3].T)[:, 1] * t
+    return ((t > 0) & (np.abs(y - foot_y_m) <= half_width_m)).reshape(H, W)
+
+
+def d435_renderer(course, intrinsics: Intrinsics, seed: int = 0, noise=None, foot_y_m: float = 0.0,
+                  block_px: int = 8):
+    """A ``render_fn`` for :class:`SyntheticSource`: the course ray cast near the camera, D435 noise on top.
+
+    Only the image blocks that can see the foot's strip (:func:`strip_block_mask`, 20 cm either
+    side of the foot's plane; the strip is 7.5 cm) are ray cast at full resolution; the rest of the
+    frame has no depth (0). The pipeline crops those pixels away anyway, and the ray cast is the
+    costly part of a synthetic frame (the D435 error model is applied to the whole frame).
+    """
+    from .camera import pixel_rays
     from .simulator import D435Noise, apply_d435_noise
 
     rays = pixel_rays(intrinsics)
+    H, W = intrinsics.height // block_px, intrinsics.width // block_px
+    blocks = rays[:H * block_px, :W * block_px].reshape(H, block_px, W, block_px, 3).transpose(0, 2, 1, 3, 4)
     rng = np.random.default_rng(seed)
     noise = D435Noise() if noise is None else noise
 
     def render(world_from_camera, timestamp_s):
         scene = course_scene(course, float(world_from_camera[0, 3]))
-        c0, c1 = strip_columns(intrinsics, world_from_camera, foot_y_m)
-        sub = Intrinsics(c1 - c0, intrinsics.height, intrinsics.fx, intrinsics.fy, intrinsics.ppx - c0,
-                         intrinsics.ppy, intrinsics.model, intrinsics.coeffs, intrinsics.depth_units_m)
+        keep = strip_block_mask(scene, intrinsics, world_from_camera, foot_y_m, block_px=block_px, rays=rays)
+        sel = blocks[keep].reshape(-1, 3)
+        d = _raycast_rays(scene, intrinsics, world_from_camera, sel)
+        out_blocks = np.zeros((H, W, block_px, block_px))
+        out_blocks[keep] = d.reshape(-1, block_px, block_px)
         exact = np.zeros((intrinsics.height, intrinsics.width))
-        exact[:, c0:c1] = raycast_depth(scene, sub, world_from_camera, rays=np.ascontiguousarray(rays[:, c0:c1]))
+        exact[:H * block_px, :W * block_px] = out_blocks.transpose(0, 2, 1, 3).reshape(H * block_px, W * block_px)
         return apply_d435_noise(exact, intrinsics, noise, rng).astype(np.float64) * intrinsics.depth_units_m
 
     return render

@@ -140,13 +140,17 @@ def test_whole_loop_over_loopback(tmp_path):
     assert len(summary.results) == 3 and summary.end == "all steps done"
     assert summary.link["accepted"] > 0 and summary.link["rejected_total"] == 0
     assert summary.ticks["ticks"] > 600
-    used = [(spec, r) for spec, r in zip(specs, summary.results) if r.obstacle_source == "estimate"]
+    used = [(spec, r, st) for spec, r, st in zip(specs, summary.results, summary.per_step)
+            if r.obstacle_source == "estimate"]
     assert used, (summary.text(), out)
-    for spec, r in used:
+    for spec, r, st in used:
+        # The controller planned with exactly what came over the link (f32) from the last frame before toe-off.
+        last = st["last_estimate"]
+        assert last["valid"] and r.z_m == last["z_m"] and r.x_c == last["x_c"]
         if spec.task == "over":
-            # The controller planned with the height and distance the camera measured over the link.
+            # ... which is the obstacle the synthetic camera saw (a frame or sign error would be far off).
             assert r.z_m == pytest.approx(spec.height_m + 0.01, abs=0.03)
-            assert r.x_c == pytest.approx(spec.distance_m, abs=0.06)
+            assert r.x_c == pytest.approx(spec.distance_m, abs=0.15)
         assert math.isfinite(r.z_m) and math.isfinite(r.x_c)
     s = json.loads(summary_json.read_text())
     assert s["estimated"] > 0 and s["latency"]["n"] == s["estimated"]

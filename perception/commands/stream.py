@@ -11,8 +11,8 @@ is in stance (the camera is used in late stance), at most ``--fps`` a second.
 
 What is sent, and when:
 
-- Every frame captured in late stance (:class:`LateStanceWindow` on the leg state at the frame, or
-  every frame with ``--every-frame``) is run through :func:`perception.pipeline.estimate_obstacle` with the
+- Every frame captured in late stance (:class:`LateStanceWindow` on the leg state at the frame:
+  thigh extended, until it flexes back towards toe-off; or every frame with ``--every-frame``) is run through :func:`perception.pipeline.estimate_obstacle` with the
   camera pose from the leg state at that frame, and the estimate is sent at once.
 - Between estimates, every ``--heartbeat-ms``, the last estimate is sent again under a new sequence
   number, with the *stale* flag (and no valid bit) once its frame is older than
@@ -475,39 +475,42 @@ def run(args) -> int:
 
 
 class LateStanceWindow:
-    """Capture trigger on the leg state: True while the leg is in late stance.
+    """Capture trigger on the leg state: True while the camera has its late-stance view.
 
     Late stance: the foot is loaded (``stance``) and the thigh has extended behind the vertical by
-    at least ``thigh_extension_rad`` (the camera on the thigh-side adapter then looks down at the
-    ground ahead), or the ground reaction force has fallen below ``grf_fraction`` of this stance's
-    peak (unloading before toe-off). Each frame in the window is used, so the estimate the
-    controller holds at toe-off comes from the last frame before it. A missing leg state is not a
-    late stance (no frame is used without a pose).
+    at least ``thigh_extension_rad``; the camera on the thigh-side adapter then looks down at the
+    ground just ahead of the toe. The view is best near the thigh's greatest extension: as the hip
+    flexes towards toe-off the camera tilts up and near obstacles leave the frame, so the window
+    closes once the thigh has come back by ``rebound_rad`` from its greatest extension in this
+    stance. The default rebound, 0.01 rad (0.6 deg, several times a thigh IMU's noise), closes the
+    window about 0.13 s before toe-off in the simulated user's gait (synthetic: a 4 cm box 23 cm
+    ahead is measured to 0.5 cm until then and lost from the frame 20 ms later). Every frame in the
+    window is used; the controller holds the last one's estimate at toe-off. A missing leg state is not a late stance (no frame is used without a pose).
 
     Examples
     --------
     >>> w = LateStanceWindow()
-    >>> st = lambda pitch, grf, stance=True: LegState(0.0, stance, pitch, 0.0, 0.1, 0.0, grf, 0.0, 0.0)
-    >>> w.update(st(0.2, 700.0)), w.update(st(-0.15, 650.0)), w.update(st(0.0, 0.0, False))
-    (False, True, False)
+    >>> st = lambda pitch, stance=True: LegState(0.0, stance, pitch, 0.0, 0.1, 0.0, 600.0, 0.0, 0.0)
+    >>> [w.update(st(p)) for p in (0.2, -0.1, -0.3, -0.295, -0.28)], w.update(st(0.0, False))
+    ([False, True, True, True, False], False)
     """
 
-    def __init__(self, thigh_extension_rad: float = 0.05, grf_fraction: float = 0.6):
+    def __init__(self, thigh_extension_rad: float = 0.05, rebound_rad: float = 0.01):
         if not 0 <= thigh_extension_rad < 1.0:
             raise ValueError(f"thigh_extension_rad: expected 0 to 1 rad, got {thigh_extension_rad!r}")
-        if not 0 < grf_fraction < 1:
-            raise ValueError(f"grf_fraction: expected a fraction in (0, 1), got {grf_fraction!r}")
+        if not 0 < rebound_rad < 1.0:
+            raise ValueError(f"rebound_rad: expected 0 to 1 rad, got {rebound_rad!r}")
         self.thigh_extension_rad = thigh_extension_rad
-        self.grf_fraction = grf_fraction
-        self._peak = 0.0
+        self.rebound_rad = rebound_rad
+        self._min_pitch = math.inf
 
     def update(self, state) -> bool:
         if state is None or not state.stance:
-            self._peak = 0.0
+            self._min_pitch = math.inf
             return False
-        self._peak = max(self._peak, state.grf_n)
-        return (state.thigh_pitch_rad <= -self.thigh_extension_rad
-                or (self._peak > 0 and state.grf_n < self.grf_fraction * self._peak))
+        p = state.thigh_pitch_rad
+        self._min_pitch = min(self._min_pitch, p)
+        return p <= -self.thigh_extension_rad and p <= self._min_pitch + self.rebound_rad
 
 
 def _make_trigger():
