@@ -667,8 +667,11 @@ def summarize(results, preset: str, seed: int, perception: str, wall_s: float = 
                                                                      ("over", "on", "level").index(kv[0][1]), kv[0][2])):
         ok = [r for r in rs if r.success]
         landed = [r for r in rs if r.swing_time_s > 0]
+        # The obstacle registered at toe-off (z_m above the level-ground fallback of 1 cm).
+        seen = [r for r in rs if r.z_m > DELTA_M + 0.005]
         rows.append({
             "controller": ctl, "task": task, "height_m": h, "trials": len(rs), "successes": len(ok),
+            "seen": len(seen), "successes_when_seen": sum(r.success for r in seen),
             "success_rate": len(ok) / len(rs),
             "min_clearance_m": float(min(r.min_clearance_m for r in rs)),
             "mean_min_clearance_m": float(np.mean([r.min_clearance_m for r in rs])),
@@ -707,12 +710,13 @@ PAPER_FIGURES = {"over": (80.0, 0.81), "on": (80.0, 0.64), "level": (60.0, 0.61)
 def format_table(summary: dict) -> str:
     lines = [f"stepsight simulate: preset {summary['preset']}, perception {summary['perception']}, seed {summary['seed']} "
              f"(synthetic: simulated user, scene and camera)",
-             f"{'controller':<12}{'task':<7}{'h cm':>5}{'trials':>7}{'ok':>5}{'rate':>7}{'min clr cm':>11}"
+             f"{'controller':<12}{'task':<7}{'h cm':>5}{'trials':>7}{'ok':>5}{'rate':>7}{'seen':>5}{'ok|seen':>8}{'min clr cm':>11}"
              f"{'peak knee deg':>14}{'swing s':>8}{'knee@TD':>8}   paper (knee deg, swing s)"]
     for r in summary["table"]:
         ref = PAPER_FIGURES.get(r["task"])
         lines.append(f"{r['controller']:<12}{r['task']:<7}{r['height_m'] * 100:>5.0f}{r['trials']:>7}{r['successes']:>5}"
-                     f"{r['success_rate'] * 100:>6.1f}%{r['min_clearance_m'] * 100:>11.1f}{r['peak_knee_deg_mean']:>14.1f}"
+                     f"{r['success_rate'] * 100:>6.1f}%{r['seen']:>5}{r['successes_when_seen']:>8}"
+                     f"{r['min_clearance_m'] * 100:>11.1f}{r['peak_knee_deg_mean']:>14.1f}"
                      f"{r['swing_time_s_mean']:>8.2f}{r['knee_at_contact_deg_mean']:>8.1f}   "
                      + (f"~{ref[0]:.0f}, {ref[1]:.2f}" if ref and r["controller"] == "cooperative" else ""))
     for ctl, v in summary["controllers"].items():
