@@ -89,3 +89,11 @@ def test_writer_validates_and_refuses_to_overwrite(tmp_path, trial):
         write_recording(tmp_path / "b.db3", INTR, [(0.0, np.zeros((240, 424), np.float32))])
     with pytest.raises(ValueError, match="increasing"):
         write_recording(tmp_path / "c.db3", INTR, [frames[1], frames[0]])
+
+
+def test_bag_writer_is_byte_reproducible(tmp_path, trial):
+    # .db3 files also hold the SDK recorder's wall-clock times; the ROS 1 writer uses frame times only
+    frames = [(f.timestamp_s, f.depth_counts) for f in trial.frames]
+    a = write_recording(tmp_path / "a.bag", INTR, frames, trial.accel, trial.gyro)
+    b = write_recording(tmp_path / "b.bag", INTR, frames, trial.accel, trial.gyro)
+    assert a.read_bytes() == b.read_bytes()
