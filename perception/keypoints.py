@@ -158,10 +158,13 @@ def _single_thread():
 
 def _kmeans(x, w, init, backend: str, max_iter: int):
     if backend == "sklearn":
+        import sklearn
         from sklearn.cluster import KMeans
 
         km = KMeans(n_clusters=len(init), init=init, n_init=1, max_iter=max_iter, algorithm="lloyd")
-        with _single_thread():
+        # the samples are finite (crop comparisons drop NaN and inf) and the parameters are built
+        # here, so scikit-learn's per-call checks are skipped: a third of its time on 300 samples
+        with _single_thread(), sklearn.config_context(assume_finite=True, skip_parameter_validation=True):
             km.fit(x, sample_weight=w)
         return km.cluster_centers_, km.labels_, float(km.inertia_)
     if backend == "numpy":
