@@ -243,6 +243,8 @@ def keypoints_from_samples(samples: np.ndarray, weights: np.ndarray, n_clusters:
     """The K-means part of :func:`kmeans_keypoints` on weighted samples (e.g. from :func:`prebin_columns`)."""
     if len(samples) == 0:
         return np.zeros((0, 2))
+    if not (np.all(np.isfinite(samples)) and np.all(np.isfinite(weights)) and np.all(weights > 0)):
+        raise ValueError("samples, weights: expected finite samples and positive finite weights")
     if method == "global":
         c, _, _ = global_kmeans(samples, weights, int(n_clusters), backend, max_iter)
     else:

@@ -95,3 +95,7 @@ def test_bad_parameters():
         kmeans_keypoints(p, 4, method="dbscan")
     with pytest.raises(ValueError, match="backend"):
         kmeans_keypoints(p, 4, backend="torch")
+    bad = p.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="finite samples"):
+        kmeans_keypoints(bad, 4, bin_m=0.0)
