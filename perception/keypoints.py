@@ -57,11 +57,16 @@ def prebin(points_xz: np.ndarray, bin_m: float = BIN_M):
     p = np.asarray(points_xz)
     if p.ndim != 2 or p.shape[1] != 2:
         raise ValueError(f"points_xz: expected shape (N, 2), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("points_xz: expected finite points (NaN or inf found)")
     return prebin_columns(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), bin_m)
 
 
 def prebin_columns(x: np.ndarray, z: np.ndarray, bin_m: float = BIN_M):
-    """:func:`prebin` on separate contiguous x and z arrays (the pipeline's layout; faster)."""
+    """:func:`prebin` on separate contiguous x and z arrays (the pipeline's layout; faster).
+
+    The values must be finite (the pipeline's crop comparisons guarantee it); not checked here.
+    """
     if bin_m < 0:
         raise ValueError(f"bin_m: expected >= 0 metres, got {bin_m}")
     if len(x) == 0 or bin_m == 0:

@@ -97,5 +97,7 @@ def test_bad_parameters():
         kmeans_keypoints(p, 4, backend="torch")
     bad = p.copy()
     bad[3, 1] = np.nan
-    with pytest.raises(ValueError, match="finite samples"):
+    with pytest.raises(ValueError, match="finite"):
         kmeans_keypoints(bad, 4, bin_m=0.0)
+    with pytest.raises(ValueError, match="expected finite points"):
+        kmeans_keypoints(bad, 4)
