@@ -174,9 +174,9 @@ def test_screenshot_is_not_blank(box_run, tmp_path):
     import cv2
 
     path, _, _ = box_run
-    png = viewer.screenshot(path, tmp_path / "shot.png", window_size="1200x700", max_width_px=1200)
+    png = viewer.screenshot(path, tmp_path / "shot.png", window_size="800x450", max_width_px=800)
     img = cv2.imread(str(png))
-    assert img is not None and img.shape[1] == 1200
+    assert img is not None and img.shape[1] == 800
     # The viewer's chrome is grey; logged data (turbo depth, orange strip, coloured lines) is not.
     hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
     coloured = float(np.mean((hsv[..., 1] > 80) & (hsv[..., 2] > 80)))
@@ -228,13 +228,13 @@ def test_dataset_rrd_verifies_and_holds_each_sample_with_its_label(dataset_run):
 def test_dataset_with_a_missing_recording_is_reported_not_fatal(tmp_path, capsys):
     from perception.dataset import make_dataset
 
-    make_dataset(tmp_path / "ds", "paper", 4, 3, frames_per_recording=2, progress=False)
+    make_dataset(tmp_path / "ds", "paper", 2, 3, frames_per_recording=1, progress=False)
     (tmp_path / "ds" / "recordings" / "00000.db3").unlink()
     out = tmp_path / "v.rrd"
     assert view_cmd.run(_parse([str(tmp_path / "ds"), "--save", str(out)])) == 0
-    assert "samples 2, skipped 2" in capsys.readouterr().out
+    assert "samples 1, skipped 1" in capsys.readouterr().out
     logs = viewer.read_rrd(out)["entities"]["/log/estimate"]["values"]["TextLog:text"]
-    assert sum("skipped" in t[0] and "not found" in t[0] for t in logs) == 2
+    assert sum("skipped" in t[0] and "not found" in t[0] for t in logs) == 1
 
 
 @pytest.fixture(scope="module")
