@@ -77,6 +77,9 @@ def test_real_time_playback_keeps_only_the_newest_frame(session_rec):
 
     class SlowTrigger:
         def update(self, state):
+            return True
+
+        def window_at(self, state):
             time.sleep(0.03)                                      # slower than the frames come
             return True
 

@@ -94,6 +94,8 @@ class RecordedLegStates:
         self.times = [s.timestamp_s for s in self.states]
         self.max_gap_s = max_gap_s
         self.received = len(self.states)
+        self.listeners = []     # called with every state, in time order, as the frames reach it
+        self._fed = 0
 
     def poll(self) -> None:
         """Nothing to receive: the states are all known."""
@@ -101,6 +103,10 @@ class RecordedLegStates:
     def state_for(self, frame) -> LegState | None:
         """The last state at or before the frame (within ``max_gap_s``), else None."""
         i = bisect.bisect_right(self.times, frame.timestamp_s + 1e-6) - 1
+        while self._fed <= i:
+            for fn in self.listeners:
+                fn(self.states[self._fed])
+            self._fed += 1
         if i < 0 or frame.timestamp_s - self.times[i] > self.max_gap_s:
             return None
         return self.states[i]
@@ -129,6 +135,7 @@ class UdpLegStates:
         self.history_s = history_s
         self._t = deque()
         self._states = deque()
+        self.listeners = []     # called with every newly accepted state, in order
 
     def poll(self) -> None:
         now = time.perf_counter()
@@ -137,6 +144,10 @@ class UdpLegStates:
             if m is not None and m is self.receiver.latest:
                 self._t.append(now)
                 self._states.append(m)
+                if self.listeners:
+                    st = m.to_state()
+                    for fn in self.listeners:
+                        fn(st)
         while self._t and self._t[0] < now - self.history_s:
             self._t.popleft()
             self._states.popleft()
@@ -242,8 +253,10 @@ class StreamSession:
     source : FrameSource (started by the session)
     legs : RecordedLegStates or UdpLegStates
     sender : perception.link.UdpEndpoint with its peer set
-    trigger : object with ``update(state: LegState) -> bool`` (True: capture this frame), or None
-        with ``config.every_frame``.
+    trigger : object or None
+        ``update(state)`` is called with every leg state as it arrives (in order) and
+        ``window_at(state) -> bool`` decides for a frame from its own leg state (True: use it).
+        None with ``config.every_frame``.
     pipeline_config : perception.pipeline.PipelineConfig
     """
 
@@ -254,6 +267,8 @@ class StreamSession:
         if trigger is None and not config.every_frame:
             raise ValueError("StreamSession: expected a trigger, or config.every_frame=True")
         self.source, self.legs, self.sender, self.trigger = source, legs, sender, trigger
+        if trigger is not None and trigger.update not in legs.listeners:
+            legs.listeners.append(trigger.update)
         self.pipeline_config = pipeline_config or PipelineConfig()
         self.config, self.geometry, self.mount = config, geometry, mount
         self.out = out if out is not None else sys.stderr
@@ -300,7 +315,7 @@ class StreamSession:
             return
         capture = self.config.every_frame
         if self.trigger is not None:
-            capture = bool(self.trigger.update(state)) or capture
+            capture = bool(self.trigger.window_at(state)) or capture
         if not capture:
             s.not_triggered += 1
             return
@@ -435,6 +450,7 @@ def run(args) -> int:
     sender = UdpEndpoint(("127.0.0.1" if to[0] in ("127.0.0.1", "localhost") else "0.0.0.0", 0), peer=to)
     listener = None
     try:
+        trigger = None if args.every_frame else LateStanceWindow()
         if args.bag:
             if not Path(args.bag).is_file():
                 raise FileNotFoundError(f"recording not found: {args.bag}")
@@ -452,8 +468,7 @@ def run(args) -> int:
 
                 noise = {"d435": D435Noise(), "harder": D435Noise.harder(), "exact": D435Noise.exact()}[args.noise]
                 src = synthetic_source(args.synthetic, legs, _parse_resolution(args.resolution), args.fps, args.seed,
-                                       noise=noise)
-        trigger = None if args.every_frame else _make_trigger()
+                                       noise=noise, window=trigger)
         session = StreamSession(src, legs, sender, trigger, PipelineConfig(mode=args.mode), cfg)
         prev = signal.getsignal(signal.SIGTERM)
         signal.signal(signal.SIGTERM, lambda *_: session.stop_event.set())
@@ -490,9 +505,11 @@ class LateStanceWindow:
     Examples
     --------
     >>> w = LateStanceWindow()
-    >>> st = lambda pitch, stance=True: LegState(0.0, stance, pitch, 0.0, 0.1, 0.0, 600.0, 0.0, 0.0)
-    >>> [w.update(st(p)) for p in (0.2, -0.1, -0.3, -0.295, -0.28)], w.update(st(0.0, False))
-    ([False, True, True, True, False], False)
+    >>> st = lambda t, pitch, stance=True: LegState(t, stance, pitch, 0.0, 0.1, 0.0, 600.0, 0.0, 0.0)
+    >>> [w.update(st(0.01 * i, p)) for i, p in enumerate((0.2, -0.1, -0.3, -0.295, -0.28))]
+    [False, True, True, True, False]
+    >>> w.window_at(st(0.03, -0.295)), w.update(st(0.05, 0.0, False))
+    (True, False)
     """
 
     def __init__(self, thigh_extension_rad: float = 0.05, rebound_rad: float = 0.01):
@@ -503,18 +520,33 @@ class LateStanceWindow:
         self.thigh_extension_rad = thigh_extension_rad
         self.rebound_rad = rebound_rad
         self._min_pitch = math.inf
+        self._t = []        # this stance: state timestamps and the greatest extension up to each
+        self._mins = []
 
     def update(self, state) -> bool:
+        """Feed the next leg state (every state, in order); returns :meth:`window_at` of it."""
         if state is None or not state.stance:
             self._min_pitch = math.inf
+            self._t, self._mins = [], []
+            return False
+        self._min_pitch = min(self._min_pitch, state.thigh_pitch_rad)
+        if self._t and state.timestamp_s < self._t[-1]:
+            self._t, self._mins = [], []   # the clock went back: a new session
+        self._t.append(state.timestamp_s)
+        self._mins.append(self._min_pitch)
+        if len(self._t) > 20000:
+            self._t, self._mins = self._t[-10000:], self._mins[-10000:]
+        return self.window_at(state)
+
+    def window_at(self, state) -> bool:
+        """Is a frame taken at ``state`` in the window? Judged with the states up to that state's time,
+        so a frame processed a little later is judged as when it was taken."""
+        if state is None or not state.stance:
             return False
         p = state.thigh_pitch_rad
-        self._min_pitch = min(self._min_pitch, p)
-        return p <= -self.thigh_extension_rad and p <= self._min_pitch + self.rebound_rad
-
-
-def _make_trigger():
-    return LateStanceWindow()
+        i = bisect.bisect_right(self._t, state.timestamp_s + 1e-9) - 1
+        lowest = min(self._mins[i], p) if i >= 0 else p
+        return p <= -self.thigh_extension_rad and p <= lowest + self.rebound_rad
 
 
 def synthetic_source(course_path, legs, resolution=(848, 480), fps: float = 90, seed: int = 0, noise=None,
@@ -527,13 +559,15 @@ def synthetic_source(course_path, legs, resolution=(848, 480), fps: float = 90, 
     course = load_course(course_path)
     intr = Intrinsics.d435_default(*resolution)
     render = d435_renderer(course, intr, seed, noise=noise)
-    window = LateStanceWindow() if window is None else window
+    if window is None:
+        window = LateStanceWindow()
+        legs.listeners.append(window.update)
 
     def pose():
         legs.poll()
         st = legs.latest()
         # Rendering costs tens of milliseconds: only frames that late stance will use are rendered.
-        if st is None or not window.update(st):
+        if st is None or not window.window_at(st):
             return None
         return world_from_camera_from_leg(st), st.timestamp_s, st
 
