@@ -101,16 +101,18 @@ def candidate_blocks(coarse_depth_m: np.ndarray, coarse_rx: np.ndarray, coarse_r
     -------
     mask : (Hb, Wb) bool
     """
-    R, t = world_from_camera[:3, :3], world_from_camera[:3, 3]
+    # python floats keep the float32 arrays float32 (a numpy float64 scalar would upcast them)
+    (r00, r01, r02, tx), (r10, r11, r12, ty), (r20, r21, r22, tz) = np.asarray(world_from_camera)[:3].tolist()
+    toe_x_m, foot_y_m = float(toe_x_m), float(foot_y_m)
     d = coarse_depth_m
     # block half-diagonal at depth d (metres) plus a fixed margin
-    grow = d * (0.75 * block_px / fx) + margin_m
-    wy = d * (R[1, 0] * coarse_rx + R[1, 1] * coarse_ry + R[1, 2]) + t[1]
-    wx = d * (R[0, 0] * coarse_rx + R[0, 1] * coarse_ry + R[0, 2]) + t[0]
-    wz = d * (R[2, 0] * coarse_rx + R[2, 1] * coarse_ry + R[2, 2]) + t[2]
-    m = ((d > 0) & (np.abs(wy - foot_y_m) <= 0.5 * limits.strip_width_m + grow)
-         & (wx >= toe_x_m + limits.x_min_ahead_m - grow) & (wx <= toe_x_m + limits.x_max_ahead_m + grow)
-         & (wz >= limits.z_min_m - grow) & (wz <= limits.z_max_m + grow))
+    grow = d * float(0.75 * block_px / fx) + float(margin_m)
+    wy = d * (coarse_rx * r10 + coarse_ry * r11 + r12) + ty
+    wx = d * (coarse_rx * r00 + coarse_ry * r01 + r02) + tx
+    wz = d * (coarse_rx * r20 + coarse_ry * r21 + r22) + tz
+    m = ((d > 0) & (np.abs(wy - foot_y_m) <= grow + 0.5 * limits.strip_width_m)
+         & (wx + grow >= toe_x_m + limits.x_min_ahead_m) & (wx - grow <= toe_x_m + limits.x_max_ahead_m)
+         & (wz + grow >= limits.z_min_m) & (wz - grow <= limits.z_max_m))
     out = m.copy()
     out[1:] |= m[:-1]
     out[:-1] |= m[1:]

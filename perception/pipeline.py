@@ -232,6 +232,8 @@ def estimate_obstacle(depth, intrinsics: Intrinsics, world_from_camera, toe_xz_m
     """
     t_start = time.perf_counter()
     d = _check_depth(depth, intrinsics)
+    if d.dtype.kind == "f" and not np.isfinite(d).all():
+        d = np.where(np.isfinite(d), d, 0.0)  # NaN/inf pixels are "no data" (float images only)
     T = np.asarray(world_from_camera, dtype=np.float64)
     toe = np.asarray(toe_xz_m, dtype=np.float64)
     if toe.shape != (2,):
@@ -249,6 +251,7 @@ def estimate_obstacle(depth, intrinsics: Intrinsics, world_from_camera, toe_xz_m
         return invalid("nan_toe")
     if not math.isfinite(foot_y_m):
         return invalid("nan_foot_y")
+    foot_y_m = float(foot_y_m)  # a numpy float64 scalar would upcast the float32 arrays
     br = _rays_for(intrinsics, rays, config.block_px, config.pixel_stride)
     timings = {}
     t0 = time.perf_counter()
