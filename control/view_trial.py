@@ -114,7 +114,7 @@ def mx_polygon(x_h_m: float, x_obs_m: float, model: SwingModel, hip_range_rad=HI
 
 
 def record_trial(spec: TrialSpec, estimate=None, perception: str = "camera", seed: int = 0,
-                 geometry: LegGeometry = LegGeometry(), frame_every_s: float = 0.01) -> dict:
+                 geometry: LegGeometry = LegGeometry(), frame_every_s: float = 0.01, mode: str = "paper") -> dict:
     """Run one trial with the cooperative controller and collect what the viewer shows.
 
     The capture pose is found with a first run without perception (the user is the same in
@@ -125,7 +125,8 @@ def record_trial(spec: TrialSpec, estimate=None, perception: str = "camera", see
     -------
     dict with ``result`` (TrialResult), ``estimate``, ``capture`` (time_s, theta_h, theta_k,
     theta_a, world_from_camera, depth_m or None), ``ticks`` (dict of (N,) arrays) and
-    ``frames`` (list of (JointSpaceFrame kwargs, swing leg points) every ``frame_every_s``).
+    ``frames`` (list of (JointSpaceFrame kwargs, swing leg points, hip (x, z)) every
+    ``frame_every_s``). ``mode`` is the pipeline's (``"paper"`` or ``"refined"``) in camera mode.
     """
     t_cap = -CAPTURE_BEFORE_TOE_OFF_S
     cap = {}
@@ -149,7 +150,7 @@ def record_trial(spec: TrialSpec, estimate=None, perception: str = "camera", see
             exact = raycast_depth(spec.scene(), intr, T)
             counts = apply_d435_noise(exact, intr, D435Noise(), np.random.default_rng(seed))
             cap["depth_m"], cap["intrinsics"] = counts, intr
-            estimate = estimate_obstacle(counts, intr, T, (0.0, 0.0), PipelineConfig(), timestamp_s=cap["time_s"])
+            estimate = estimate_obstacle(counts, intr, T, (0.0, 0.0), PipelineConfig(mode=mode), timestamp_s=cap["time_s"])
         elif perception == "gt":
             estimate = ground_truth_estimate(spec, (0.0, 0.0), spec.task != "level", cap["time_s"])
         else:
@@ -216,7 +217,8 @@ def log_trial(rec, params: dict) -> dict:
     spec = TrialSpec(task, float(params.get("height_m", 0.08)) if task != "level" else 0.0,
                      float(params.get("distance_m", 0.4)) if task != "level" else 0.0, int(params.get("seed", 0)))
     perception = str(params.get("perception", "camera"))
-    data = record_trial(spec, perception=perception, seed=spec.seed)
+    mode = str(params.get("mode", "paper"))
+    data = record_trial(spec, perception=perception, seed=spec.seed, mode=mode)
     r, est, cap = data["result"], data["estimate"], data["capture"]
     geometry = LegGeometry()
 
@@ -234,7 +236,10 @@ def log_trial(rec, params: dict) -> dict:
     if cap["depth_m"] is not None:
         from perception.commands.view import frame_stages
 
-        _, strip_world, strip_xz = frame_stages(cap["depth_m"], intr, cap["world_from_camera"], (0.0, 0.0))
+        from perception.pipeline import PipelineConfig
+
+        _, strip_world, strip_xz = frame_stages(cap["depth_m"], intr, cap["world_from_camera"], (0.0, 0.0),
+                                                config=PipelineConfig(mode=mode))
         viewer.log_strip(rec, strip_world)
     else:
         strip_xz = np.zeros((0, 2))

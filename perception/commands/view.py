@@ -22,7 +22,6 @@ no display).
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 
