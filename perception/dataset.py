@@ -592,6 +592,16 @@ def bin_key(label: Label) -> tuple:
     return (label.task, _bin_of(label.height_m, HEIGHT_BINS_M), _bin_of(label.front_distance_m, DISTANCE_BINS_M))
 
 
+def _bin_order(label: Label) -> tuple:
+    """Sort key of a label's bin: task, then height bin, then distance bin (by value)."""
+    def index(v, bins):
+        return next((i for i, (lo, hi) in enumerate(bins) if lo <= v < hi), len(bins))
+
+    if not label.obstacle:
+        return (TASKS.index(label.task), -1, -1)
+    return (TASKS.index(label.task), index(label.height_m, HEIGHT_BINS_M), index(label.front_distance_m, DISTANCE_BINS_M))
+
+
 def _stats(rows) -> dict:
     """Metrics over (label, result) pairs. Rates are None when their denominator is empty."""
     n = len(rows)
@@ -703,7 +713,7 @@ def evaluate(dataset: Dataset, *, mode: str = "refined", pose: str = "gt", jobs:
     report["invalid"] = [{"id": s.id, "reason": by_id[s.id]["reason"]} for s in dataset.samples
                          if by_id[s.id]["status"] != "ok"]
     bins = OrderedDict()
-    for s in sorted(dataset.samples, key=lambda s: (TASKS.index(s.label.task), s.label.height_m, s.label.front_distance_m)):
+    for s in sorted(dataset.samples, key=lambda s: _bin_order(s.label)):
         bins.setdefault(bin_key(s.label), []).append((s.label, by_id[s.id]))
     report["bins"] = [{"task": k[0], "height_bin": k[1], "distance_bin": k[2], **_stats(v)} for k, v in bins.items()]
     keys = ("status", "reason", "z_m_raw", "z_m", "x_c", "x_c_raw", "fallback", "toe_z_m")
