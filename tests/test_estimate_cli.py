@@ -147,3 +147,18 @@ def test_errors_exit_2_with_one_line(files, argv, message, capsys):
     assert err.startswith("stepsight estimate: error:")
     import re
     assert re.search(message, err), err
+
+
+def test_refine_ground_corrects_a_tilted_pose(files, tmp_path, capsys):
+    from perception.leg import rot_y
+
+    err = np.eye(4)
+    err[:3, :3] = rot_y(np.radians(2.0))  # a mount off by 2 deg: the far ground reads 3 cm off
+    (tmp_path / "tilted.json").write_text(json.dumps((err @ T).tolist()))
+    out = tmp_path / "refined.json"
+    assert run_cli("estimate", files / "frame.png", "--pose", tmp_path / "tilted.json", "--toe", "0,0",
+                   "--refine-ground", "--mode", "refined", "--json", out) == 0
+    d = read(out)
+    assert d["ground_correction_deg"] == pytest.approx(2.0, abs=0.2)
+    assert abs(d["z_m_raw"] - 0.08) <= 0.003 and abs(d["x_c"] - 0.45) <= 0.005
+    assert "ground-plane pose correction" in capsys.readouterr().out
