@@ -282,6 +282,7 @@ def log_static(rec: rr.RecordingStream, intrinsics: Intrinsics | None = None, *,
         "series/phase/phase": ("phase (4: mirror hip)", (190, 110, 255)),
         "series/height/toe_z_m": ("toe z", (255, 255, 0)),
         "series/height/z_m": ("z_m", _C_ZM),
+        "series/height/true_height_m": ("label height", _C_TRUTH),
     }
     for path, (name, color) in styles.items():
         rec.log(path, rr.SeriesLines(names=[name], colors=[color], widths=[2.0]), static=True)

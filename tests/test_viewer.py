@@ -219,6 +219,8 @@ def test_dataset_rrd_verifies_and_holds_each_sample_with_its_label(dataset_run):
     fronts = np.array([s.label.front_distance_m for s in data.samples])
     assert np.mean(np.abs(z_raw_logged - heights)) == pytest.approx(report["height_mae_m"], abs=1e-6)
     assert np.mean(np.abs(x_c_logged - fronts)) == pytest.approx(report["distance_mae_m"], abs=1e-6)
+    true_h = np.ravel(ents["/series/height/true_height_m"]["values"]["Scalars:scalars"])
+    np.testing.assert_allclose(true_h[~np.isnan(true_h)], heights)
     strip_counts = [len(p) for p in _positions(ents["/world/strip"], "Points3D:positions")]
     assert all(n > 1000 for n in strip_counts)
     views = {name for _, name, _ in summary["views"] if name}

@@ -372,6 +372,7 @@ def log_dataset(rec, root, args, config=None) -> dict:
         est = info["estimate"]
         viewer.log_scalar(rec, "series/height/z_m", est.z_m)
         viewer.log_scalar(rec, "series/height/toe_z_m", float(toe[1]))
+        viewer.log_scalar(rec, "series/height/true_height_m", lab.height_m if lab.obstacle else 0.0)
         shown += 1
     if not static_done:
         viewer.log_static(rec)
