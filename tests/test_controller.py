@@ -176,3 +176,20 @@ def test_set_obstacle_validation():
         c.set_obstacle({"z_m": 0.1}, 0.0)
     with pytest.raises(ValueError, match="received_at_s"):
         c.set_obstacle(None, float("nan"))
+
+
+def test_ankle_returns_to_perpendicular_by_minimum_jerk():
+    cfg = ControllerConfig()
+    c = SwingController(cfg)
+    start_swing(c)
+    a = []
+    for i in range(1, 400):
+        a.append(c.step(reading(0.1 + 0.001 * i)).ankle_position_rad)
+    a = np.array(a)
+    assert a[0] == pytest.approx(-0.35, abs=0.01)
+    assert np.all(np.diff(a) >= -1e-12)  # monotonic towards 0 (from plantarflexion)
+    assert a[int(cfg.ankle_return_s * 1000)] == pytest.approx(0.0, abs=1e-9) and a[-1] == 0.0
+    # Minimum jerk: half-way at half the time, zero velocity at both ends.
+    i_half = int(cfg.ankle_return_s * 500) - 1
+    assert a[i_half] == pytest.approx(-0.175, abs=0.01)
+    assert abs(a[1] - a[0]) < 1e-4

@@ -96,3 +96,19 @@ def test_quick_preset_summary_and_cli(tmp_path, capsys):
     assert "success_rate" in capsys.readouterr().out or True
     with pytest.raises(ValueError, match="controllers"):
         run_preset("quick", 2, "gt", ("magic",))
+
+
+@pytest.mark.parametrize("distance", [0.55, 0.70])
+def test_far_obstacles_lift_off_in_time(distance):
+    # k_min: even with the M_x edge far away the toe reaches z_m before it reaches the obstacle.
+    from control.kinematics import SwingModel
+    m = SwingModel.from_geometry()
+    seen = {}
+
+    def tick(s, cmd, u):
+        if cmd.phase >= 2 and "toe_x" not in seen:
+            seen["toe_x"] = m.toe(s.hip_angle_rad, s.knee_angle_rad, s.hip_x_m, s.hip_z_m)[0]
+
+    r = run_trial(TrialSpec("over", 0.08, distance, 8), "cooperative", "gt", on_tick=tick)
+    assert r.success, r.cause
+    assert seen["toe_x"] < distance
