@@ -350,8 +350,10 @@ def test_recording_with_a_pose_source_verifies_and_reads_back(recorded, tmp_path
         assert ents[p]["rows"] >= 3, p
     z_raw = [-s[0][0, 1] for s in _positions(ents["/sagittal/z_m_raw"], "LineStrips2D:strips")]
     assert len(z_raw) == 3 and all(abs(z - 0.08) < 0.02 for z in z_raw), z_raw
-    if pose == "legstates":  # the leg's chain and joint-space point come with the leg states
+    if pose == "legstates":  # the leg's chain, joint-space point and angles come with the leg states
         assert ents["/world/leg/toe"]["rows"] == 3 and ents["/joint/p"]["rows"] == 3
+        knee = np.ravel(ents["/series/angles/theta_k_deg"]["values"]["Scalars:scalars"])
+        assert len(knee[~np.isnan(knee)]) == 3 and np.all((knee[~np.isnan(knee)] > 0) & (knee[~np.isnan(knee)] < 40))
     assert ents["/series/height/z_m"]["components"]["Scalars:scalars"].count(1) == 3
     assert ("2D", viewer.VIEW_SAGITTAL, "sagittal") in summary["views"]
 

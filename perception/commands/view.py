@@ -22,6 +22,7 @@ no display).
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -122,7 +123,7 @@ def log_perception_frame(rec, depth, intrinsics, world_from_camera, toe_xz_m, *,
     chain : perception.leg.StanceChain, optional
         The stance leg at capture (drawn in 3D).
     leg_angles_rad : (theta_h, theta_k), optional
-        The joint-space point at capture.
+        The joint-space point at capture (radians), also plotted in degrees on the angle series.
     truth_boxes : tuple of perception.scene.Box
         Labelled obstacles, drawn in 3D; ``true_front_m``/``true_height_m`` in the sagittal map.
 
@@ -144,6 +145,8 @@ def log_perception_frame(rec, depth, intrinsics, world_from_camera, toe_xz_m, *,
     counts = viewer.log_sagittal(rec, strip_xz, est, true_front_m, true_height_m)
     if leg_angles_rad is not None:
         viewer.log_joint_point(rec, *leg_angles_rad)
+        viewer.log_scalar(rec, "series/angles/theta_h_deg", math.degrees(leg_angles_rad[0]))
+        viewer.log_scalar(rec, "series/angles/theta_k_deg", math.degrees(leg_angles_rad[1]))
     viewer.log_text(rec, "log/estimate", _describe(est))
     return {"estimate": est, "strip": n_strip, **counts}
 
@@ -166,8 +169,6 @@ def _describe(est) -> str:
 # ------------------------------------------------------------------------------------ inputs
 def log_box(rec, height_m: float, distance_m: float, config=None) -> dict:
     """One exact ray-cast frame: a box ``height_m`` high whose front is ``distance_m`` ahead of the toe."""
-    import math as m
-
     from .. import viewer
     from ..camera import Intrinsics
     from ..leg import stance_chain, world_from_camera_leg
@@ -179,7 +180,7 @@ def log_box(rec, height_m: float, distance_m: float, config=None) -> dict:
         raise CommandError(f"--box DISTANCE_M: expected 0.05 to 1.5 m ahead of the toe, got {distance_m}")
     intr = Intrinsics.d435_default()
     # Late stance: thigh extended 20 deg, knee 5 deg, ankle dorsiflexed 10 deg, toe at the origin.
-    th, tk, ta = m.radians(-20.0), m.radians(5.0), m.radians(10.0)
+    th, tk, ta = math.radians(-20.0), math.radians(5.0), math.radians(10.0)
     T = world_from_camera_leg(th, tk, ta, (0.0, 0.0))
     box = Box.on_ground(distance_m, 0.3, 0.4, height_m)
     depth = raycast_depth(Scene((box,)), intr, T)
