@@ -94,6 +94,9 @@ class ControllerConfig:
         |theta_k - (theta_h - theta_0)| below which phase three mirrors the hip.
     delta_m, fallback_x_c_m : float
         The paper's height margin and level-walking x_c for fallbacks.
+    level_lift_floor : bool
+        Phase one lifts the toe at least as fast as the level-walking lift-off (z_t + delta within
+        fallback_x_c_m of the toe) until the toe is that high (our addition; False: the paper's rule).
     """
 
     dt_s: float = 0.001
@@ -113,9 +116,14 @@ class ControllerConfig:
     converge_tol_rad: float = math.radians(1.0)
     delta_m: float = DELTA_M
     fallback_x_c_m: float = FALLBACK_X_C_M
+    level_lift_floor: bool = True
 
     def __post_init__(self):
         for name, v in self.__dict__.items():
+            if name == "level_lift_floor":
+                if not isinstance(v, bool):
+                    raise ValueError(f"ControllerConfig.level_lift_floor: expected a bool, got {v!r}")
+                continue
             if not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise ValueError(f"ControllerConfig.{name}: expected a finite number, got {v!r}")
         positive = ("dt_s", "k_max", "k1_max", "knee_velocity_max_rad_s", "obstacle_max_age_s", "ankle_return_s",
@@ -284,6 +292,8 @@ class SwingController:
         self.z_m = 0.0
         self.x_obs = 0.0
         self.x_c = 0.0
+        self._z_level = 0.0
+        self._x_level = 0.0
         self.toe_capture = (0.0, 0.0)
         self.obstacle_source = "none"
         self.phase = 0
@@ -348,6 +358,9 @@ class SwingController:
             # The paper's level-walking lift-off from the toe where it leaves the ground.
             self.z_m, self.x_c, self.toe_capture = toe_z + c.delta_m, c.fallback_x_c_m, (toe_x, toe_z)
         self.x_obs = self.toe_capture[0] + self.x_c
+        # The level-walking lift-off from the toe at toe-off (the floor of phase one's slope).
+        self._z_level = toe_z + c.delta_m
+        self._x_level = toe_x + c.fallback_x_c_m
         self.obstacle_source = source
 
     # ------------------------------------------------------------------ transitions
@@ -517,6 +530,21 @@ class SwingController:
             k = c.k_max
         return k * hv
 
+    def _edge_slope(self, th, tk, xh, zh, z_m, x_obs, kmin, m, c) -> float:
+        # k_1 = dtheta_k / dtheta_h from P^t to the M_z boundary at the M_x edge theta_h'.
+        status, th_e = mx_edge(tk, xh, x_obs, m)
+        if status == OK:
+            dh = th_e - th
+            if dh < c.min_hip_distance_rad:
+                return c.k1_max  # the toe is at (or past) x_obs while still below z_m: lift as fast as allowed
+            st, b, _ = mz_boundary(th_e, zh, z_m, m)
+            if st == OK:
+                return (b - tk) / dh
+            return 0.0 if st == EMPTY else c.k1_max
+        if status == FULL:
+            return c.k1_max
+        return kmin  # the M_x edge cannot be established (obstacle far away): k_min alone
+
     def _phase_one_slope(self, th, tk, xh, zh, z_m, m, c) -> float:
         # k_min: slope from P^t to the peak of M_z (its height over the hip distance to it). The
         # peak is taken within the knee's range: where b rises past the knee limit first, that
@@ -533,24 +561,17 @@ class SwingController:
             kmin = (b_p - tk) / dh
         else:
             kmin = 0.0
-        status, th_e = mx_edge(tk, xh, self.x_obs, m)
-        if status == OK:
-            dh = th_e - th
-            if dh < c.min_hip_distance_rad:
-                # The toe is at (or past) x_obs while still below z_m: lift as fast as allowed.
-                k1 = c.k1_max
-            else:
-                st, b, _ = mz_boundary(th_e, zh, z_m, m)
-                if st == OK:
-                    k1 = (b - tk) / dh
-                elif st == EMPTY:
-                    k1 = 0.0
-                else:
-                    k1 = c.k1_max
-        elif status == FULL:
-            k1 = c.k1_max
-        else:
-            k1 = kmin  # the M_x edge cannot be established (obstacle far away): k_min alone
+        k1 = self._edge_slope(th, tk, xh, zh, z_m, self.x_obs, kmin, m, c)
+        if c.level_lift_floor and self._x_level < self.x_obs:
+            # Never lift more lazily than the paper's level-walking lift-off (z_t + delta within 20 cm
+            # of the toe) while the toe is still below that height: a far obstacle estimate, or a
+            # noise step on level ground, must not make the toe scuff the ground.
+            z_lvl = self._z_level + (z_m - self.z_m)
+            st, b, _ = mz_boundary(th, zh, z_lvl, m)
+            if st == OK and tk < b:
+                k_lvl = self._edge_slope(th, tk, xh, zh, z_lvl, self._x_level, 0.0, m, c)
+                if k_lvl > k1:
+                    k1 = k_lvl
         if k1 < kmin:
             k1 = kmin
         if k1 > c.k1_max:

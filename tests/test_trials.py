@@ -112,3 +112,17 @@ def test_far_obstacles_lift_off_in_time(distance):
     r = run_trial(TrialSpec("over", 0.08, distance, 8), "cooperative", "gt", on_tick=tick)
     assert r.success, r.cause
     assert seen["toe_x"] < distance
+
+
+@pytest.mark.parametrize("floor,expect_ok", [(True, True), (False, False)])
+def test_level_lift_floor_against_a_noise_step(floor, expect_ok):
+    # The paper's literal rule on noisy level ground: z_m barely above z_t, x_c on a far noise step.
+    from control.controller import ControllerConfig
+    from perception.obstacle import ObstacleEstimate
+    e = ObstacleEstimate(z_m=0.0105, x_c=0.88, z_m_raw=0.0005, x_c_raw=0.88, fallback=False, valid=True,
+                         reason="ok", toe_xz_m=np.zeros(2))
+    r = run_trial(TrialSpec("level", 0.0, 0.0, 1, 3), "cooperative", estimate=e,
+                  config=ControllerConfig(level_lift_floor=floor))
+    assert r.success is expect_ok
+    if not expect_ok:
+        assert r.cause == "toe_scuff"  # phase one lifts for an obstacle 88 cm away: too lazily
