@@ -12,13 +12,17 @@ Swing control (section "Methods" of the paper; ``docs/control.md`` gives our rea
 1. Phase one: ``thetadot_k = k_1 thetadot_h``, ``k_1 = dtheta_k / dtheta_h``: ``dtheta_h`` from P^t to
    the M_x edge at the current knee angle (``theta_h'``), ``dtheta_k`` from P^t up to ``b(theta_h')``;
    ``k_1 >= k_min`` where k_min is the slope from P^t to the peak of M_z (its height over the hip
-   distance to it, that distance floored at ``min_hip_distance_rad``). When the M_x edge cannot be
-   established (obstacle beyond reach at this knee angle) k_min alone applies; when the toe is
-   already at x_obs while still below z_m, ``k1_max`` applies (flex as fast as allowed).
+   distance to it, that distance floored at ``min_hip_distance_rad``), the peak taken within the
+   knee's range (where b first rises through the knee limit, if it does). When the M_x edge
+   cannot be established (obstacle beyond reach at this knee angle) k_min alone applies; when the
+   toe is already at x_obs while still below z_m, ``k1_max`` applies (flex as fast as allowed).
+   ``level_lift_floor``: never more lazily than the level-walking lift-off. Until the ankle is
+   back to perpendicular, z_m is raised by how far the real toe hangs below the model's.
 2. Phase two (toe reached z_m): ``k_2 = b'(theta_h)``; once ``k_2 < 0`` the hip height used for M_z
    is frozen for the rest of the swing so that M_z cannot inflate as the hip lowers.
 3. Phase three (heel ahead of the hip): tangent rule with the running maximum of the hip velocity
-   (floored at ``hip_velocity_floor_rad_s``), ``|k| <= k_max``; on saturation
+   (floored at ``hip_velocity_floor_rad_s``), ``|k| <= k_max``; on saturation (or a non-negative
+   slope: phase three only extends)
    ``thetadot_k = -C^t k_max thetadot_h`` with ``C^t = (theta_k - theta_h + theta_0) /
    (theta_k* - theta_h* + theta_0)``; once ``theta_k`` is within ``converge_tol_rad`` of
    ``theta_h - theta_0``, ``thetadot_k = thetadot_h`` (the shank keeps the forward lean theta_0).
@@ -34,7 +38,8 @@ Missing or bad inputs (what happens, by design):
   began, or one older than ``obstacle_max_age_s`` at toe-off: the swing uses the paper's
   level-walking lift-off, ``z_m = z_t + delta`` and ``x_c = 20 cm`` from the toe at toe-off, and
   :attr:`SwingController.obstacle_source` says why (``"missing"``, ``"invalid:<reason>"``,
-  ``"stale"``, ``"previous_stance"``). An estimate arriving during a swing is kept for the next one.
+  ``"stale"``, ``"previous_stance"``, ``"out_of_range"``). An estimate arriving during a swing is
+  kept for the next one.
 - A non-finite sensor value: the tick is a fault; the command holds the last knee and ankle
   position command with zero velocity and ``fault`` True; the swing resumes on the next finite tick.
 - The state machine never swallows an exception raised by a transition callback.
@@ -43,7 +48,7 @@ Missing or bad inputs (what happens, by design):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from perception.leg import LegGeometry
 from perception.obstacle import DELTA_M, FALLBACK_X_C_M, ObstacleEstimate

@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -38,7 +38,7 @@ from .controller import (KNEE_MAX_RAD, KNEE_MIN_RAD, STANCE, SWING, ActuatorComm
                          SensorReading, StateMachine, SwingController, _min_jerk)
 from .kinematics import SwingModel, foot_points
 from .regions import OK, mz_boundary
-from .user import (_ANKLE, _I_HC, _I_TO, _KNEE, KneeActuator, SimulatedUser, UserParams, sample_params)
+from .user import _I_HC, _I_TO, _KNEE, KneeActuator, SimulatedUser, UserParams, sample_params
 
 __all__ = ["TrialSpec", "TrialResult", "run_trial", "make_trials", "run_preset", "BlindController",
            "PlannerController", "ground_truth_estimate", "camera_estimate", "register_cli", "CONTROLLERS"]
@@ -187,7 +187,6 @@ class BlindController(_TimedSwing):
     def __init__(self, config: ControllerConfig = ControllerConfig(), geometry: LegGeometry = LegGeometry(),
                  swing_s: float = 0.61):
         super().__init__(config, geometry)
-        w_t = np.array([0.0])
         from .user import _T
         self._tk = _T[_I_TO:_I_HC + 1] * (swing_s / _T[_I_HC])
         self._kn = _KNEE[_I_TO:_I_HC + 1]
