@@ -678,6 +678,9 @@ def summarize(results, preset: str, seed: int, perception: str, wall_s: float = 
             "peak_knee_deg_max": float(max(math.degrees(r.peak_knee_rad) for r in rs)),
             "swing_time_s_mean": float(np.mean([r.swing_time_s for r in landed])) if landed else 0.0,
             "knee_at_contact_deg_mean": float(np.mean([math.degrees(r.knee_at_contact_rad) for r in landed])) if landed else 0.0,
+            # Mean onset of each phase after toe-off, over the trials that reached it (seconds).
+            "phase_onset_s_mean": {str(ph): float(np.mean(v)) for ph in (2, 3, 4, "saturated")
+                                   if (v := [r.phase_times_s[ph] for r in rs if ph in r.phase_times_s])},
         })
     per_ctl = {}
     for ctl in sorted({r.controller for r in results}):
