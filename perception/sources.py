@@ -176,13 +176,6 @@ class _LatestSlot:
             self._cv.notify_all()
             return f
 
-    def discard(self) -> bool:
-        """Drop the waiting frame, if any (True if there was one)."""
-        with self._cv:
-            had, self._frame = self._frame is not None, None
-            self._cv.notify_all()
-            return had
-
     def wake(self):
         with self._cv:
             self._cv.notify_all()
@@ -298,6 +291,16 @@ def _find_motion(device):
     return None, []
 
 
+def _intrinsics_of(depth_sensor, depth_profile) -> Intrinsics:
+    import pyrealsense2 as rs
+
+    units = 0.001
+    if depth_sensor.supports(rs.option.depth_units):
+        units = float(depth_sensor.get_option(rs.option.depth_units))
+    vp = depth_profile.as_video_stream_profile()
+    return Intrinsics.from_rs(vp.get_intrinsics(), depth_units_m=round(units, 7))
+
+
 class _RealSenseSource(_SourceBase):
     """Depth and motion sensors of one rs.device (live or playback) opened with callbacks."""
 
@@ -317,11 +320,7 @@ class _RealSenseSource(_SourceBase):
         self.serial = (device.get_info(rs.camera_info.serial_number)
                        if device.supports(rs.camera_info.serial_number) else "")
         depth_sensor = _find_depth_sensor(device)
-        units = 0.001
-        if depth_sensor.supports(rs.option.depth_units):
-            units = float(depth_sensor.get_option(rs.option.depth_units))
-        vp = depth_profile.as_video_stream_profile()
-        self.intrinsics = Intrinsics.from_rs(vp.get_intrinsics(), depth_units_m=round(units, 7))
+        self.intrinsics = _intrinsics_of(depth_sensor, depth_profile)
         if self.want_imu:
             motion, profiles = _find_motion(device)
             if motion is not None:
@@ -448,11 +447,10 @@ class PlaybackSource(_RealSenseSource):
         if target - now > 1.0 or target < now - 1.0:
             self._t0 = (now, timestamp_s)  # a time jump in the file: re-anchor rather than stall or race
             return
-        while True:
-            left = target - time.perf_counter()
-            if left <= 0:
-                return
-            time.sleep(left if left > 0.002 else 0)
+        left = target - time.perf_counter()
+        if left > 0:
+            # A plain sleep: spinning here would fight the consumer for the interpreter lock.
+            time.sleep(left)
 
     def start(self) -> "PlaybackSource":
         import pyrealsense2 as rs
@@ -481,6 +479,22 @@ class PlaybackSource(_RealSenseSource):
         self._open_sensors(dev, profile)
         pb.resume()
         return self
+
+    def peek_intrinsics(self) -> Intrinsics:
+        """The recording's depth intrinsics, without starting playback (for a warm-up before start)."""
+        import pyrealsense2 as rs
+
+        if not self.path.exists():
+            raise FileNotFoundError(f"recording not found: {self.path}")
+        try:
+            dev = rs.context().load_device(str(self.path))
+        except RuntimeError as e:
+            raise SourceError(f"recording {self.path}: librealsense cannot open it ({e})") from None
+        depth = _find_depth_sensor(dev)
+        if depth is None:
+            raise SourceError(f"recording {self.path}: no z16 depth stream in it")
+        profile = next(p for p in depth.get_stream_profiles() if p.format() == rs.format.z16)
+        return _intrinsics_of(depth, profile)
 
     def _on_status(self, status) -> None:
         import pyrealsense2 as rs
@@ -609,6 +623,15 @@ class LiveSource(_RealSenseSource):
         self.started = True
         self._open_sensors(dev, profile)
         return self
+
+    def peek_intrinsics(self) -> Intrinsics:
+        """The chosen depth mode's intrinsics, without starting the device (for a warm-up before start)."""
+        import pyrealsense2 as rs
+
+        if self._ctx is None:
+            self._ctx = rs.context()
+        dev = self._given_device if self._given_device is not None else self._pick_device()
+        return _intrinsics_of(_find_depth_sensor(dev), self._depth_profile(dev))
 
     def _on_devices_changed(self, info) -> None:
         try:

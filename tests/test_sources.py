@@ -227,3 +227,9 @@ def test_live_source_frame_path_with_a_software_device():
         assert {s.kind for f in got for s in f.imu} == {"accel", "gyro"}
     finally:
         src.stop()
+
+
+def test_peek_intrinsics_does_not_start_playback(rec90):
+    src = PlaybackSource(rec90)
+    intr = src.peek_intrinsics()
+    assert (intr.width, intr.height) == (212, 120) and not src.started and src.stats.frames_in == 0

@@ -373,18 +373,15 @@ class StreamSession:
         """Run until the source ends, ``duration_s`` passes, ``stop_event`` is set or Ctrl-C."""
         cfg = self.config
         end = "stopped"
-        self.source.start()
         if warm_up:
-            self.warm_up(getattr(self.source, "intrinsics", None))
+            # Before the source starts, so that no frame waits for (or is dropped during) the warm-up.
+            peek = getattr(self.source, "peek_intrinsics", None)
+            self.warm_up(peek() if peek is not None else getattr(self.source, "intrinsics", None))
             # Objects that live for the whole session (modules, caches) leave the garbage collector's
             # generations, so its full collections stay short during the loop.
             gc.collect()
             gc.freeze()
-            # A frame that arrived during the warm-up is old now: drop it (counted) rather than report
-            # the warm-up as latency. Playback as fast as possible waited for us and keeps it.
-            slot = getattr(self.source, "_slot", None)
-            if slot is not None and not slot.blocking and slot.discard():
-                self.source.stats.dropped += 1
+        self.source.start()
         t_start = time.perf_counter()
         next_status = t_start + cfg.status_s if cfg.status_s > 0 else math.inf
         try:
