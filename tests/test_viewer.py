@@ -154,11 +154,12 @@ def test_bad_inputs_name_the_problem(tmp_path):
         view_cmd.run(_parse(["--box", "0.08", "3.0", "--save", str(tmp_path / "b.rrd")]))
 
 
-def test_cli_without_display_saves_and_says_how_to_open(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("extra", [[], ["--spawn"]])
+def test_cli_without_display_saves_and_says_how_to_open(tmp_path, monkeypatch, capsys, extra):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     monkeypatch.chdir(tmp_path)
-    assert view_cmd.run(_parse(["--box", "0.04", "0.3"])) == 0
+    assert view_cmd.run(_parse(["--box", "0.04", "0.3", *extra])) == 0
     out = capsys.readouterr().out
     assert (tmp_path / view_cmd.DEFAULT_RRD).is_file()
     assert f"rerun {view_cmd.DEFAULT_RRD}" in out and "no display" in out
