@@ -430,7 +430,7 @@ def _pose_for(sample: Sample, pose: str, depth, intr, accel, ts, geometry, mount
 
 
 def _accel_ground_pose(accel_camera, points_camera, toe_camera, max_tilt_rad: float = math.radians(30.0),
-                       max_toe_offset_m: float = 0.05) -> np.ndarray:
+                       max_toe_offset_m: float = 0.05, max_points: int = 6000) -> np.ndarray:
     """Camera pose from the accelerometer and the ground plane that the stance toe stands on.
 
     During late stance the thigh accelerates (knee flexing, thigh swinging forward), so one
@@ -457,12 +457,15 @@ def _accel_ground_pose(accel_camera, points_camera, toe_camera, max_tilt_rad: fl
         if len(remaining) < 100:
             break
         try:
-            n, off, inl = fit_ground_plane(p[remaining], up_a, max_tilt_rad=max_tilt_rad, seed=k)
+            n, off, inl = fit_ground_plane(p[remaining], up_a, max_tilt_rad=max_tilt_rad, seed=k,
+                                           max_points=max_points)
         except GroundPlaneError:
             break
         d_toe = abs(float(n @ toe_camera + off))
         if best is None or d_toe < best[0]:
             best = (d_toe, n, off)
+        if d_toe < 0.01:  # the toe stands on it: no other plane can be the ground
+            break
         remaining = np.delete(remaining, inl)
     if best is None or best[0] > max_toe_offset_m:
         raise GroundPlaneError(f"ground plane: no plane within {math.degrees(max_tilt_rad):.0f} deg of the "
