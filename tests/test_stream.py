@@ -224,3 +224,16 @@ def test_the_streams_leg_state_receiver_survives_100k_malformed_datagrams():
     c = legs.receiver.counters
     assert c.received == sent and c.rejected_total == 100_000 and c.accepted == n_valid
     assert seen == [float(i) for i in range(n_valid)]        # every valid state delivered, in order
+
+
+def test_make_recording_then_stream_it(tmp_path, capsys):
+    rec = tmp_path / "mk.db3"
+    assert stream_cmd.run(_args(["--make-recording", str(rec), "--steps", "1", "--fps", "30",
+                                 "--resolution", "212x120"])) == 0
+    assert "synthetic" in capsys.readouterr().out
+    states = read_legstates(legstates_path(rec))
+    with PlaybackSource(rec, real_time=False) as src:
+        n = 0
+        while src.read(2.0) is not None:
+            n += 1
+    assert n == sum(s.stance for s in states) > 0

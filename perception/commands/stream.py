@@ -57,6 +57,9 @@ def register(subparsers) -> None:
     src.add_argument("--serial", metavar="SN", help="live RealSense device by serial number ('any' for the only one)")
     src.add_argument("--synthetic", metavar="COURSE",
                      help="synthetic frames of the course written by `stepsight controller --course COURSE`")
+    src.add_argument("--make-recording", metavar="FILE",
+                     help="write a synthetic late-stance session (.db3/.bag, --steps steps at --fps) with its "
+                          "leg-state sidecar, to try the command without a camera, and exit")
     p.add_argument("--to", default=DEFAULT_TO, help="HOST:PORT to send SSOB obstacle messages to (default %(default)s)")
     p.add_argument("--listen", default=DEFAULT_LISTEN,
                    help="HOST:PORT to receive SSLG leg states on (default %(default)s; loopback unless asked)")
@@ -74,9 +77,10 @@ def register(subparsers) -> None:
     p.add_argument("--leg-timeout-ms", type=float, default=100.0,
                    help="leg states older than this give no pose: frames are not used (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="synthetic sensor-noise seed (default %(default)s)")
-    p.add_argument("--resolution", default="424x240",
-                   help="synthetic depth resolution WxH (default %(default)s, a D435 depth mode; 848x480 costs "
-                        "four times the ray casting)")
+    p.add_argument("--resolution", default=None,
+                   help="synthetic depth resolution WxH (default 424x240 for --synthetic, a D435 depth mode whose "
+                        "ray casting costs a quarter of 848x480's; 848x480 for --make-recording)")
+    p.add_argument("--steps", type=int, default=10, help="--make-recording: number of late-stance stretches")
     p.add_argument("--noise", choices=("d435", "harder", "exact"), default="d435",
                    help="synthetic depth error model (perception.simulator.D435Noise; default %(default)s)")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
@@ -436,6 +440,17 @@ def run(args) -> int:
     from ..pipeline import PipelineConfig
     from ..sources import LiveSource, PlaybackSource, SourceError, legstates_path, read_legstates
 
+    if args.make_recording:
+        from ..camera import Intrinsics
+        from ..sources import legstates_path, write_synthetic_recording
+
+        if not 1 <= args.steps <= 1000:
+            raise CommandError(f"--steps: expected 1 to 1000, got {args.steps}")
+        intr = Intrinsics.d435_default(*_parse_resolution(args.resolution or "848x480"))
+        path = write_synthetic_recording(args.make_recording, "paper", args.seed, args.steps, args.fps, intr)
+        print(f"wrote {path} and {legstates_path(path).name} ({args.steps} late-stance stretches at {args.fps} fps, "
+              f"{intr.width}x{intr.height}; synthetic)")
+        return 0
     to = parse_host_port(args.to, "--to")
     listen = parse_host_port(args.listen, "--listen")
     if args.fps not in (30, 60, 90):
@@ -464,7 +479,7 @@ def run(args) -> int:
                 from ..simulator import D435Noise
 
                 noise = {"d435": D435Noise(), "harder": D435Noise.harder(), "exact": D435Noise.exact()}[args.noise]
-                src = synthetic_source(args.synthetic, legs, _parse_resolution(args.resolution), args.fps, args.seed,
+                src = synthetic_source(args.synthetic, legs, _parse_resolution(args.resolution or "424x240"), args.fps, args.seed,
                                        noise=noise, window=trigger)
         session = StreamSession(src, legs, sender, trigger, PipelineConfig(mode=args.mode), cfg)
         prev = signal.getsignal(signal.SIGTERM)
