@@ -495,7 +495,7 @@ def _eval_group(samples, pose: str, mode: str, geometry, mount) -> list:
     rec_path = samples[0].recording
     if rec_path is not None:
         try:
-            rec = read_recording(rec_path, frames=[s.frame for s in samples])
+            rec = read_recording(rec_path, frames=[s.frame for s in samples], imu=pose.startswith("accel"))
             intr = rec.intrinsics
             accel = rec.accel
             for s in samples:

@@ -328,7 +328,8 @@ def _shared_context():
     return _CONTEXT
 
 
-def read_recording(path, *, depth: bool = True, frames=None, timeout_s: float | None = None) -> Recording:
+def read_recording(path, *, depth: bool = True, frames=None, imu: bool = True,
+                   timeout_s: float | None = None) -> Recording:
     """Read a ``.db3`` or ``.bag`` RealSense recording through pyrealsense2 playback.
 
     Parameters
@@ -339,6 +340,9 @@ def read_recording(path, *, depth: bool = True, frames=None, timeout_s: float | 
     frames : iterable of int, optional
         Keep only these depth frame indices (0-based, playback order); others are timestamps only
         (their image slot is None).
+    imu : bool
+        Play the motion sensor too (False: ``accel`` and ``gyro`` stay empty; the SDK spends about
+        0.2 ms of CPU on each IMU sample, a third of the reading time of a late-stance recording).
     timeout_s : float, optional
         Give up after this long (default: 10 s plus 1 s per 20 MB).
 
@@ -355,7 +359,7 @@ def read_recording(path, *, depth: bool = True, frames=None, timeout_s: float | 
     with _CONTEXT_LOCK:
         ctx = _shared_context()
         try:
-            return _read_recording(ctx, path, depth=depth, frames=frames, timeout_s=timeout_s)
+            return _read_recording(ctx, path, depth=depth, frames=frames, imu=imu, timeout_s=timeout_s)
         finally:
             try:
                 ctx.unload_device(str(path))
@@ -363,7 +367,8 @@ def read_recording(path, *, depth: bool = True, frames=None, timeout_s: float | 
                 pass
 
 
-def _read_recording(ctx, path, *, depth: bool = True, frames=None, timeout_s: float | None = None) -> Recording:
+def _read_recording(ctx, path, *, depth: bool = True, frames=None, imu: bool = True,
+                    timeout_s: float | None = None) -> Recording:
     """The body of :func:`read_recording` with the shared context held."""
     import pyrealsense2 as rs
 
@@ -434,6 +439,8 @@ def _read_recording(ctx, path, *, depth: bool = True, frames=None, timeout_s: fl
         pb.pause()
         for s in sensors:
             profs = list(s.get_stream_profiles())
+            if not imu:
+                profs = [p for p in profs if p.stream_type() == rs.stream.depth]
             if profs:
                 s.open(profs)
                 s.start(on_frame)

@@ -97,3 +97,11 @@ def test_bag_writer_is_byte_reproducible(tmp_path, trial):
     a = write_recording(tmp_path / "a.bag", INTR, frames, trial.accel, trial.gyro)
     b = write_recording(tmp_path / "b.bag", INTR, frames, trial.accel, trial.gyro)
     assert a.read_bytes() == b.read_bytes()
+
+
+def test_depth_only_reading(tmp_path, trial):
+    frames = [(f.timestamp_s, f.depth_counts) for f in trial.frames]
+    p = write_recording(tmp_path / "d.db3", INTR, frames, trial.accel, trial.gyro)
+    rec = read_recording(p, imu=False)
+    assert rec.accel == [] and rec.gyro == [] and len(rec.depth_frames) == len(frames)
+    assert np.array_equal(rec.depth_frames[-1][1], frames[-1][1])
