@@ -33,7 +33,9 @@ DEFAULT_RRD = "stepsight-view.rrd"
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("view", help="look at a recording, a dataset or a simulated trial in the rerun viewer",
-                              description=__doc__.split("\n\n")[0])
+                              description="Show what the camera saw, what perception made of it and what the "
+                                          "controller did, in the rerun viewer (docs/viewer.md). Give one input: a "
+                                          "recording, a dataset directory, --simulate or --box.")
     p.add_argument("source", nargs="?", help="recording (.db3/.bag) or dataset directory")
     src = p.add_argument_group("input")
     src.add_argument("--simulate", action="store_true", help="simulate one closed-loop trial and show its swing")
