@@ -639,7 +639,7 @@ def _stats(rows) -> dict:
 
 
 def evaluate(dataset: Dataset, *, mode: str = "refined", pose: str = "gt", jobs: int = 1,
-             progress: bool = True) -> dict:
+             progress: bool = True, _group_fn=None) -> dict:
     """Run the pipeline on every sample; metrics overall and per (task, height, distance) bin.
 
     Detection: an obstacle whose front face is in view counts as detected when the frame is valid,
@@ -648,6 +648,8 @@ def evaluate(dataset: Dataset, *, mode: str = "refined", pose: str = "gt", jobs:
     that above the toe. Height error ``|z_m' - height_m|`` and distance error
     ``|x_c - front_distance_m|`` are over the detected obstacles. Samples whose input cannot be read
     are listed in ``invalid`` and left out of the rates.
+
+    ``_group_fn`` replaces the per-recording worker function (tests make a worker die with it).
     """
     if mode not in ("paper", "refined"):
         raise ValueError(f"mode: expected 'paper' or 'refined', got {mode!r}")
@@ -658,6 +660,7 @@ def evaluate(dataset: Dataset, *, mode: str = "refined", pose: str = "gt", jobs:
     from joblib import Parallel, delayed
     from tqdm import tqdm
 
+    group_fn = _eval_group if _group_fn is None else _group_fn
     groups: dict = OrderedDict()
     for s in dataset.samples:
         key = str(s.recording) if s.recording is not None else f"image:{s.id}"
@@ -681,7 +684,7 @@ def evaluate(dataset: Dataset, *, mode: str = "refined", pose: str = "gt", jobs:
     with tqdm(total=len(dataset.samples), desc=f"eval {mode}/{pose}", unit="sample", disable=not progress) as bar:
         if jobs == 1:
             for g in group_list:
-                res = _eval_group(g, pose, mode, dataset.geometry, dataset.mount)
+                res = group_fn(g, pose, mode, dataset.geometry, dataset.mount)
                 by_id.update((r["id"], r) for r in res)
                 bar.update(len(res))
         else:
@@ -694,7 +697,7 @@ def evaluate(dataset: Dataset, *, mode: str = "refined", pose: str = "gt", jobs:
             while todo:
                 try:
                     results = Parallel(n_jobs=jobs, return_as="generator_unordered", batch_size=1)(
-                        delayed(_eval_group)(g, pose, mode, dataset.geometry, dataset.mount) for g in todo)
+                        delayed(group_fn)(g, pose, mode, dataset.geometry, dataset.mount) for g in todo)
                     for res in results:
                         by_id.update((r["id"], r) for r in res)
                         bar.update(len(res))

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -167,3 +168,17 @@ def test_bad_arguments(tiny):
         evaluate(ds, mode="magic")
     with pytest.raises(ValueError, match="preset"):
         make_dataset(tiny.parent / "x", "nope", 2, 0)
+
+
+def test_a_worker_that_dies_does_not_end_the_evaluation(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _crashing_worker import crash_on_corrupt
+
+    ds = _image_dataset(tmp_path)
+    rep = evaluate(ds, jobs=2, progress=False, _group_fn=crash_on_corrupt)
+    reasons = {i["id"]: i["reason"] for i in rep["invalid"]}
+    assert reasons["corrupt"].startswith("worker_crashed")
+    assert reasons["missing"].startswith("recording_missing")
+    assert rep["n_detected"] == 1 and rep["n_level"] == 1  # the others were evaluated
