@@ -385,6 +385,8 @@ class TargetSession:
                         if link.receiver.is_stale():
                             s.toe_off_stale += 1
                     clock.wait_next()
+                    if self.stop_event.is_set():
+                        raise KeyboardInterrupt  # Ctrl-C / SIGTERM: end within the step, keep the summary
 
                 r = run_trial(spec, controller=ctl, perception="none", config=self.config, geometry=g,
                               dt_s=1.0 / self.rate_hz, on_tick=on_tick)
@@ -433,12 +435,16 @@ def run(args) -> int:
     try:
         link = TargetLink(endpoint, stale_after_s=args.stale_ms / 1e3)
         session = TargetSession(link, specs, args.rate_hz, out=None if args.quiet else sys.stdout)
-        prev = signal.getsignal(signal.SIGTERM)
-        signal.signal(signal.SIGTERM, lambda *_: session.stop_event.set())
+        # Ctrl-C and SIGTERM end the session cleanly, with its summary (a handler of our own, also
+        # where the shell started us with SIGINT ignored).
+        prev = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+        for sig in prev:
+            signal.signal(sig, lambda *_: session.stop_event.set())
         try:
             summary = session.run(wait_s=args.wait_s)
         finally:
-            signal.signal(signal.SIGTERM, prev)
+            for sig, h in prev.items():
+                signal.signal(sig, h)
     finally:
         endpoint.close()
     if args.offline_compare:

@@ -199,9 +199,12 @@ class _SourceBase:
         self._imu: list = []
         self._last_frame_number = None
         self.started = False
+        self._stopping = False
 
     # Called from librealsense's threads: never raise out of a callback.
     def _on_motion(self, f) -> None:
+        if self._stopping:
+            return
         try:
             import pyrealsense2 as rs
 
@@ -344,6 +347,8 @@ class _RealSenseSource(_SourceBase):
         """Hook for playback's real-time pacing (live frames come at the device's pace)."""
 
     def _on_depth(self, f) -> None:
+        if self._stopping:
+            return
         try:
             arrival = time.perf_counter()
             ts = f.get_timestamp() * 1e-3
@@ -433,7 +438,7 @@ class PlaybackSource(_RealSenseSource):
         self.real_time = real_time
         self.speed = float(speed)
         self._t0 = None
-        self._device = None
+        self._device = self._playback = None
         self._last_put_s = time.perf_counter()
 
     def _pace(self, timestamp_s: float) -> None:
@@ -472,6 +477,7 @@ class PlaybackSource(_RealSenseSource):
         self._started_playing = threading.Event()
         pb.set_status_changed_callback(self._on_status)
         self._slot.reopen()
+        self._stopping = False
         self.started = True
         # Playback starts with the first sensor started: hold it until both are, so that neither
         # stream loses its first samples.
@@ -506,7 +512,7 @@ class PlaybackSource(_RealSenseSource):
             self._slot.wake()
 
     def _done(self) -> bool:
-        if self.stats.eof:
+        if self.stats.eof or self._playback is None:
             return True
         # The status callback is the normal end; polling the status as well covers a missed callback.
         try:
@@ -523,9 +529,17 @@ class PlaybackSource(_RealSenseSource):
         return self._playback.get_duration().total_seconds() if self._device is not None else math.nan
 
     def stop(self) -> None:
+        self._stopping = True
         self._slot.close()
         if self._device is not None:
+            try:
+                self._playback.pause()  # the reader thread stops handing out frames before the sensors stop
+            except RuntimeError:
+                pass
             self._close_sensors()
+            # Release the device now: it holds our callbacks (a cycle through C++ that the garbage
+            # collector cannot see); left to interpreter exit, its status callback would fire then.
+            self._device = self._playback = self._ctx = None
         self.started = False
 
 
@@ -620,6 +634,7 @@ class LiveSource(_RealSenseSource):
         self._device = dev
         self._ctx.set_devices_changed_callback(self._on_devices_changed)
         self._slot.reopen()
+        self._stopping = False
         self.started = True
         self._open_sensors(dev, profile)
         return self

@@ -415,7 +415,7 @@ class StreamSession:
             if cfg.status_s > 0:
                 self.out.write("\n")
         s = self.summary
-        s.end = end
+        s.end = "stopped (Ctrl-C or SIGTERM)" if end == "stopped" and self.stop_event.is_set() else end
         s.wall_s = time.perf_counter() - t_start
         s.source = self.source.stats.to_dict()
         s.legs = self.legs.counters()
@@ -482,14 +482,18 @@ def run(args) -> int:
                 src = synthetic_source(args.synthetic, legs, _parse_resolution(args.resolution or "424x240"), args.fps, args.seed,
                                        noise=noise, window=trigger)
         session = StreamSession(src, legs, sender, trigger, PipelineConfig(mode=args.mode), cfg)
-        prev = signal.getsignal(signal.SIGTERM)
-        signal.signal(signal.SIGTERM, lambda *_: session.stop_event.set())
+        # Ctrl-C and SIGTERM end the session cleanly, with its summary (a handler of our own, also
+        # where the shell started us with SIGINT ignored).
+        prev = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+        for sig in prev:
+            signal.signal(sig, lambda *_: session.stop_event.set())
         try:
             summary = session.run(args.duration_s)
         except SourceError as e:
             raise CommandError(str(e)) from None
         finally:
-            signal.signal(signal.SIGTERM, prev)
+            for sig, h in prev.items():
+                signal.signal(sig, h)
     finally:
         sender.close()
         if listener is not None:
