@@ -106,9 +106,16 @@ def _image_dataset(root, broken_recording=True):
                        "length_m": 0.0, "width_m": 0.0, "in_view": False}),
     ):
         depth = np.rint(raycast_depth(Scene(boxes), intr, T) / 0.001).astype(np.uint16)
-        np.save(root / f"{sid}.npy", depth)
+        if sid == "box":
+            np.save(root / f"{sid}.npy", depth)
+            name = f"{sid}.npy"
+        else:  # a 16-bit PNG
+            import cv2
+
+            cv2.imwrite(str(root / f"{sid}.png"), depth)
+            name = f"{sid}.png"
         d = intr.to_dict()
-        samples.append({"id": sid, "depth": f"{sid}.npy", "intrinsics": d, "depth_units": 0.001,
+        samples.append({"id": sid, "depth": name, "intrinsics": d, "depth_units": 0.001,
                         "T_world_camera": T.tolist(), "toe_m": [0.0, 0.0], "label": lab})
     if broken_recording:
         (root / "corrupt.db3").write_bytes(b"\x00" * 3000)
