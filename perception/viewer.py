@@ -618,7 +618,22 @@ def log_text(rec: rr.RecordingStream, path: str, text: str) -> None:
 
 # ------------------------------------------------------------------------------- sinks, files
 def rerun_executable() -> list:
-    """Command that runs the rerun viewer binary: the venv's ``rerun`` next to this Python, else PATH."""
+    """Command that runs the rerun viewer binary.
+
+    The binary bundled with rerun-sdk (``rerun_cli/rerun``) is run directly rather than through
+    the ``rerun`` console script, which runs it as a child: stopping the script would leave the
+    viewer (and its ports) behind. ``RERUN_CLI_PATH`` overrides it, as for the console script.
+    """
+    override = os.environ.get("RERUN_CLI_PATH")
+    if override:
+        return [override]
+    import importlib.util
+
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin:
+        binary = Path(spec.origin).parent / ("rerun.exe" if sys.platform.startswith("win") else "rerun")
+        if binary.is_file():
+            return [str(binary)]
     here = Path(sys.executable).parent / "rerun"
     if here.exists():
         return [str(here)]

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import shutil
+import signal
 
 import numpy as np
 import pytest
@@ -385,7 +387,7 @@ def test_serve_hosts_the_web_viewer_on_loopback(box_run):
     web, grpc = _free_port(), _free_port()
     cmd = viewer.serve_command(path, web_port=web, grpc_port=grpc)
     assert cmd[cmd.index("--bind") + 1] == "127.0.0.1"
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline, status = time.monotonic() + 60, None
         while time.monotonic() < deadline and status is None:
@@ -396,5 +398,5 @@ def test_serve_hosts_the_web_viewer_on_loopback(box_run):
                 time.sleep(0.5)
         assert status == 200
     finally:
-        proc.terminate()
+        os.killpg(proc.pid, signal.SIGTERM)  # the viewer and anything it started
         proc.wait(10)
