@@ -267,6 +267,7 @@ def _trial_samples(index: int, seed_seq, preset: str, n_frames: int, frame_picks
         f = trial.frames[k]
         lab = scenario.label(f.in_view)
         lab["front_face_pixels"] = f.front_face_pixels
+        lab["max_elevation_in_view_m"] = round(f.max_elevation_in_view_m, 6)
         out.append({
             "id": f"{index:05d}-f{k}",
             "recording": rel.as_posix(),

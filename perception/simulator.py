@@ -596,6 +596,21 @@ class SimFrame:
     leg_measured: LegState
     in_view: bool
     front_face_pixels: int
+    max_elevation_in_view_m: float = 0.0
+
+
+def max_elevation_in_view(depth_m: np.ndarray, rays: np.ndarray, world_from_camera: np.ndarray, toe_x_m: float,
+                          foot_y_m: float, strip_half_width_m: float = 0.075, reach_m: float = 1.5) -> float:
+    """Highest exact surface point in the foot's strip within ``reach_m`` ahead of the toe (metres).
+
+    For a staircase this is the top of the highest step in view, which is what the paper's maximum
+    elevation ``z_m'`` measures; the label's ``height_m`` stays the first step's height.
+    """
+    ok = depth_m > 0
+    T = np.asarray(world_from_camera, float)
+    p = (rays[ok] * depth_m[ok, None]) @ T[:3, :3].T + T[:3, 3]
+    m = (np.abs(p[:, 1] - foot_y_m) <= strip_half_width_m) & (p[:, 0] >= toe_x_m) & (p[:, 0] <= toe_x_m + reach_m)
+    return float(p[m, 2].max()) if m.any() else 0.0
 
 
 @dataclass(frozen=True)
@@ -665,10 +680,11 @@ def simulate_trial(scenario: Scenario, rng: np.random.Generator, *, n_frames: in
                        thigh_roll_rad=truth.thigh_roll_rad + rb + rng.normal(0, leg_noise.thigh_noise_std_rad),
                        knee_rad=truth.knee_rad + rng.normal(0, leg_noise.knee_noise_std_rad),
                        ankle_rad=truth.ankle_rad + rng.normal(0, leg_noise.ankle_noise_std_rad))
-        npx = 0
+        npx, zmax = 0, 0.0
         if scenario.target is not None:
             npx = front_face_pixels(scenario.scene, scenario.target, intr, T, m.foot_y_m, depth_m=exact, rays=rays)
-        frames.append(SimFrame(device_t0 + t, counts, T, truth, meas, npx >= IN_VIEW_MIN_PIXELS, npx))
+            zmax = max_elevation_in_view(exact, rays, T, m.toe_x_m, m.foot_y_m)
+        frames.append(SimFrame(device_t0 + t, counts, T, truth, meas, npx >= IN_VIEW_MIN_PIXELS, npx, zmax))
     accel, gyro, ab, gb = simulate_imu(m, t_first, m.duration_s, imu, rng)
     accel = [(device_t0 + t, v) for t, v in accel]
     gyro = [(device_t0 + t, v) for t, v in gyro]

@@ -201,3 +201,18 @@ def test_trial_frames_span_late_stance_and_are_reproducible():
     assert all(abs(f.leg_measured.knee_rad - f.leg_true.knee_rad) < 0.02 for f in a.frames)
     with pytest.raises(ValueError, match="n_frames"):
         simulate_trial(sc, np.random.default_rng(5), n_frames=30, intrinsics=SMALL)
+
+
+def test_max_elevation_in_view_sees_the_steps_of_a_staircase():
+    from perception.scene import staircase
+    from perception.simulator import max_elevation_in_view
+
+    intr = SMALL
+    rays = pixel_rays(intr)
+    T = LateStanceMotion().world_from_camera(0.1)
+    steps = staircase(0.4, 3, 0.15, 0.28)
+    z = raycast_depth(Scene(steps), intr, T, rays=rays)
+    top = max_elevation_in_view(z, rays, T, 0.0, 0.0)
+    # above the first step (part of the second riser is in view), never above the last step
+    assert 0.16 < top <= 0.45
+    assert max_elevation_in_view(raycast_depth(Scene(), intr, T, rays=rays), rays, T, 0.0, 0.0) == pytest.approx(0.0, abs=1e-9)
