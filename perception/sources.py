@@ -138,41 +138,50 @@ class FrameSource(Protocol):
 
 
 class _LatestSlot:
-    """Holds the newest frame. ``blocking`` makes ``put`` wait for the consumer instead of dropping."""
+    """Holds the newest frame (a newer one replaces it: dropped, counted).
 
-    def __init__(self, stats: SourceStats, blocking: bool = False):
+    ``blocking`` (playback as fast as possible) keeps every frame instead: a FIFO of up to
+    ``capacity`` frames, and ``put`` waits for the consumer only when it is full. (A single blocking
+    slot would deadlock with the SDK while a source starts: the playback thread can deliver the
+    first frame while the consumer's thread is still inside the SDK starting the other sensors.)
+    """
+
+    def __init__(self, stats: SourceStats, blocking: bool = False, capacity: int = 64):
+        from collections import deque
+
         self._cv = threading.Condition()
-        self._frame = None
+        self._frames = deque()
         self._closed = False
         self.blocking = blocking
+        self.capacity = capacity if blocking else 1
         self.stats = stats
 
     def put(self, frame: Frame) -> None:
         with self._cv:
-            if self.blocking:
-                while self._frame is not None and not self._closed:
-                    self._cv.wait(0.1)
+            while self.blocking and len(self._frames) >= self.capacity and not self._closed:
+                self._cv.wait(0.1)
             if self._closed:
                 return
-            if self._frame is not None:
+            if not self.blocking and self._frames:
+                old = self._frames.popleft()
                 self.stats.dropped += 1
-                if self._frame.imu:
+                if old.imu:
                     # The dropped frame's IMU samples stay with the stream: every sample is delivered.
-                    frame = replace(frame, imu=self._frame.imu + frame.imu)
-            self._frame = frame
+                    frame = replace(frame, imu=old.imu + frame.imu)
+            self._frames.append(frame)
             self._cv.notify_all()
 
     def get(self, timeout_s: float, done: Callable[[], bool]):
         deadline = time.perf_counter() + max(0.0, timeout_s)
         with self._cv:
-            while self._frame is None:
+            while not self._frames:
                 if self._closed or done():
                     return None
                 left = deadline - time.perf_counter()
                 if left <= 0:
                     return None
                 self._cv.wait(min(left, 0.05))
-            f, self._frame = self._frame, None
+            f = self._frames.popleft()
             self._cv.notify_all()
             return f
 
@@ -183,7 +192,7 @@ class _LatestSlot:
     def close(self):
         with self._cv:
             self._closed = True
-            self._frame = None
+            self._frames.clear()
             self._cv.notify_all()
 
     def reopen(self):
