@@ -612,13 +612,13 @@ def make_trials(preset: str, seed: int) -> list:
 
 
 def _run_one(args):
-    spec, ctl, perception, est, mode = args
-    r = run_trial(spec, ctl, perception, estimate=est, pipeline_mode=mode)
-    return r
+    spec, ctl, perception, est, mode, config = args
+    return run_trial(spec, ctl, perception, config=config, estimate=est, pipeline_mode=mode)
 
 
 def run_preset(preset: str, seed: int = 0, perception: str = "gt", controllers=CONTROLLERS, jobs: int = 1,
-               progress: bool = False, pipeline_mode: str = "refined") -> dict:
+               progress: bool = False, pipeline_mode: str = "refined",
+               config: ControllerConfig = ControllerConfig()) -> dict:
     """Run every trial of a preset with every controller; returns the JSON-ready summary.
 
     Every controller sees the same trials (same obstacle, same user draw, same seed) and the same
@@ -635,7 +635,7 @@ def run_preset(preset: str, seed: int = 0, perception: str = "gt", controllers=C
         tp = time.perf_counter()
         estimates[t.index] = trial_estimate(t, perception, pipeline_mode=pipeline_mode)
         perception_ms[t.index] = (time.perf_counter() - tp) * 1e3
-    work = [(t, c, perception, estimates[t.index], pipeline_mode) for c in controllers for t in trials]
+    work = [(t, c, perception, estimates[t.index], pipeline_mode, config) for c in controllers for t in trials]
     if jobs > 1:
         from joblib import Parallel, delayed
         results = Parallel(n_jobs=jobs)(delayed(_run_one)(w) for w in work)
@@ -746,6 +746,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated subset of " + ",".join(CONTROLLERS))
     p.add_argument("--pipeline-mode", default="refined", choices=("paper", "refined"),
                    help="camera mode: the pipeline's rule (paper: literal; refined: 2 cm minimum height, raw-point x_c)")
+    p.add_argument("--no-level-lift-floor", action="store_true",
+                   help="the paper's phase one as written: no floor at the level-walking lift-off")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--json", default=None, help="write the summary (with every trial) to this file")
     p.set_defaults(func=_cli_run)
@@ -756,7 +758,9 @@ def _cli_run(args) -> int:
     if args.jobs < 1:
         raise ValueError(f"--jobs: expected >= 1, got {args.jobs}")
     summary = run_preset(args.preset, args.seed, args.perception, ctls, jobs=args.jobs, progress=args.jobs == 1,
-                         pipeline_mode=args.pipeline_mode)
+                         pipeline_mode=args.pipeline_mode,
+                         config=ControllerConfig(level_lift_floor=not args.no_level_lift_floor))
+    summary["level_lift_floor"] = not args.no_level_lift_floor
     print(format_table(summary))
     if args.json:
         with open(args.json, "w") as f:
