@@ -93,7 +93,7 @@ class UserParams:
     thigh_scale: float = THIGH_SCALE
     hip_height_offset_m: float = 0.0
     hip_hike_m: float = 0.0
-    hike_onset_s: float = 0.05
+    hike_onset_s: float = 0.0
     hold_angle_rad: float = math.inf
     hold_creep_rad_s: float = 0.15
     hold_release_x_m: float = -math.inf
@@ -153,7 +153,7 @@ def sample_params(task: str, rng: np.random.Generator, box=None) -> UserParams:
         raise ValueError(f"sample_params: task {task!r} needs the obstacle box")
     h = min(box.z_max_m, 0.16)
     frac = h / 0.16
-    hold = math.radians(32.0 - 20.0 * frac + float(rng.uniform(-2.0, 2.0)))
+    hold = math.radians(30.0 - 20.0 * frac + float(rng.uniform(-2.0, 2.0)))
     # After a high step the user brings the thigh back faster while lowering the hip to land.
     common = dict(extend_speed_rad_s=float(rng.uniform(0.8, 1.2)),
                   hip_hike_m=float(rng.uniform(0.6, 1.0)) * 0.04 * frac, hold_angle_rad=hold,
