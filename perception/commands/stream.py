@@ -78,8 +78,9 @@ def register(subparsers) -> None:
                    help="leg states older than this give no pose: frames are not used (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="synthetic sensor-noise seed (default %(default)s)")
     p.add_argument("--resolution", default=None,
-                   help="synthetic depth resolution WxH (default 424x240 for --synthetic, a D435 depth mode whose "
-                        "ray casting costs a quarter of 848x480's; 848x480 for --make-recording)")
+                   help="synthetic depth resolution WxH (default 640x360 for --synthetic, a D435 depth mode whose "
+                        "ray casting costs half of 848x480's, so frames are ready within late stance; 424x240 on a "
+                        "busy machine; 848x480 for --make-recording)")
     p.add_argument("--steps", type=int, default=10, help="--make-recording: number of late-stance stretches")
     p.add_argument("--noise", choices=("d435", "harder", "exact"), default="d435",
                    help="synthetic depth error model (perception.simulator.D435Noise; default %(default)s)")
@@ -479,7 +480,7 @@ def run(args) -> int:
                 from ..simulator import D435Noise
 
                 noise = {"d435": D435Noise(), "harder": D435Noise.harder(), "exact": D435Noise.exact()}[args.noise]
-                src = synthetic_source(args.synthetic, legs, _parse_resolution(args.resolution or "424x240"), args.fps, args.seed,
+                src = synthetic_source(args.synthetic, legs, _parse_resolution(args.resolution or "640x360"), args.fps, args.seed,
                                        noise=noise, window=trigger)
         session = StreamSession(src, legs, sender, trigger, PipelineConfig(mode=args.mode), cfg)
         # Ctrl-C and SIGTERM end the session cleanly, with its summary (a handler of our own, also
