@@ -6,14 +6,15 @@ Sources (one of): ``--bag FILE`` plays a ``.db3``/``.bag`` recording (real time 
 states from the controller (``SSLG`` on ``--listen``); ``--synthetic COURSE`` renders synthetic
 frames (labelled synthetic: ray cast plus the D435 error model) of the course that
 ``stepsight controller --course COURSE`` simulates, at the pose of the received leg states, so the
-whole loop runs on one machine over loopback. Synthetic frames are rendered only while the leg
-is in stance (the camera is used in late stance), at most ``--fps`` a second.
+whole loop runs on one machine over loopback. Synthetic frames are rendered only in the
+late-stance window (the only frames used), at most ``--fps`` a second.
 
 What is sent, and when:
 
 - Every frame captured in late stance (:class:`LateStanceWindow` on the leg state at the frame:
-  thigh extended, until it flexes back towards toe-off; or every frame with ``--every-frame``) is run through :func:`perception.pipeline.estimate_obstacle` with the
-  camera pose from the leg state at that frame, and the estimate is sent at once.
+  thigh extended, until it flexes back towards toe-off; or every frame with ``--every-frame``) is
+  run through :func:`perception.pipeline.estimate_obstacle` with the camera pose from the leg
+  state at that frame, and the estimate is sent at once.
 - Between estimates, every ``--heartbeat-ms``, the last estimate is sent again under a new sequence
   number, with the *stale* flag (and no valid bit) once its frame is older than
   ``--max-frame-age-ms``; before the first estimate a *no data* message is sent. A controller that
@@ -517,7 +518,8 @@ class LateStanceWindow:
     stance. The default rebound, 0.01 rad (0.6 deg, several times a thigh IMU's noise), closes the
     window about 0.13 s before toe-off in the simulated user's gait (synthetic: a 4 cm box 23 cm
     ahead is measured to 0.5 cm until then and lost from the frame 20 ms later). Every frame in the
-    window is used; the controller holds the last one's estimate at toe-off. A missing leg state is not a late stance (no frame is used without a pose).
+    window is used; the controller holds the last one's estimate at toe-off. A missing leg state
+    is not a late stance (no frame is used without a pose).
 
     Examples
     --------
