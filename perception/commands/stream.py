@@ -399,7 +399,8 @@ class StreamSession:
                 self.legs.poll()
                 frame = self.source.read(cfg.read_timeout_s)
                 if frame is not None:
-                    self.legs.poll()  # states that came while waiting for the frame
+                    if frame.leg_state is None:
+                        self.legs.poll()  # states that came while waiting for the frame
                     self.process(frame)
                 elif self.source.stats.eof:
                     end = "end of source"
