@@ -115,7 +115,10 @@ def _free_port():
 
 
 def test_whole_loop_over_loopback(tmp_path):
-    """Target (here, 1 kHz) and `stepsight stream --synthetic` (subprocess) on loopback, a short session."""
+    """Target (here, 1 kHz) and `stepsight stream --synthetic` (subprocess) on loopback, a short session.
+
+    Small exact frames (256x144, a D435 mode, no sensor noise) keep the test about the loop, and
+    quick enough that frames are ready within late stance on a busy machine."""
     from control.target import TargetSession
 
     specs = [s for s in session_specs("paper", 40, 5) if s.task == "over"][:2] + \
@@ -126,7 +129,8 @@ def test_whole_loop_over_loopback(tmp_path):
     summary_json = tmp_path / "stream.json"
     proc = subprocess.Popen(
         [sys.executable, "-m", "perception", "stream", "--synthetic", str(course), "--listen", f"127.0.0.1:{p_stream}",
-         "--to", f"127.0.0.1:{p_ctl}", "--resolution", "424x240", "--status-s", "0", "--json", str(summary_json),
+         "--to", f"127.0.0.1:{p_ctl}", "--resolution", "256x144", "--noise", "exact", "--status-s", "0",
+         "--json", str(summary_json),
          "--duration-s", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     ep = UdpEndpoint(("127.0.0.1", p_ctl), peer=("127.0.0.1", p_stream))
     try:
