@@ -963,8 +963,9 @@ def write_synthetic_recording(path, preset: str = "paper", seed: int = 0, n_step
     Each step is :func:`perception.simulator.simulate_trial` of a drawn scenario: every frame of its
     late-stance stretch at ``fps`` with D435i IMU samples; steps follow each other on one device
     clock, ``gap_s`` apart (the swing, when the camera is not used and nothing is recorded). The
-    sidecar ``FILE.legstates.jsonl`` holds the measured leg state of every frame (stance) and a
-    swing state at each toe-off. Returns the recording's path.
+    sidecar ``FILE.legstates.jsonl`` holds a mid-stance state 0.3 s (at most half the gap) before each stretch (thigh
+    vertical, full load: the stance began before the recorded frames), the measured leg state of
+    every frame (stance) and a swing state at each toe-off. Returns the recording's path.
     """
     from .camera import pixel_rays
     from .recording import write_recording
@@ -980,6 +981,10 @@ def write_synthetic_recording(path, preset: str = "paper", seed: int = 0, n_step
         n = max(1, int(sc.motion.duration_s * fps))
         trial = simulate_trial(sc, rng, n_frames=n, fps=fps, intrinsics=intr, rays=rays)
         shift = t - trial.frames[0].timestamp_s
+        # The leg states cover the whole stance; the camera recorded only its late part.
+        first = trial.frames[0].leg_measured
+        states.append(LegState(t - min(0.3, 0.5 * gap_s), True, 0.0, first.thigh_roll_rad, 0.1, 0.0, 700.0, first.toe_x_m,
+                               first.toe_z_m, first.foot_y_m))
         for f in trial.frames:
             frames.append((f.timestamp_s + shift, f.depth_counts))
             states.append(_replace_ts(f.leg_measured, f.timestamp_s + shift))

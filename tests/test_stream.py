@@ -236,4 +236,30 @@ def test_make_recording_then_stream_it(tmp_path, capsys):
         n = 0
         while src.read(2.0) is not None:
             n += 1
-    assert n == sum(s.stance for s in states) > 0
+    assert n == sum(s.stance for s in states) - 1 > 0       # one mid-stance state before the frames
+
+
+def test_default_trigger_uses_late_stance_frames_only(session_rec):
+    """The late-stance window (perception.capture's trigger plus the rebound) over a recording."""
+    from perception.commands.stream import LateStanceWindow
+
+    states = read_legstates(legstates_path(session_rec))
+    s, rx_ep, tx = _session(PlaybackSource(session_rec, real_time=False), RecordedLegStates(states),
+                            every_frame=False, trigger=LateStanceWindow())
+    summary = s.run()
+    rx_ep.close()
+    tx.close()
+    assert summary.frames == summary.estimated + summary.not_triggered
+    assert summary.estimated > 0 and summary.not_triggered > 0   # the first 0.15 s of stance is not late
+    # The frames used are those at least min_stance_s after stance onset, with the thigh extended.
+    onset = {}
+    t_on = None
+    for st in states:
+        if st.stance and t_on is None:
+            t_on = st.timestamp_s
+        if not st.stance:
+            t_on = None
+        onset[st.timestamp_s] = t_on
+    late = [st for st in states if st.stance and st.timestamp_s - onset[st.timestamp_s] >= 0.15
+            and st.thigh_pitch_rad <= -0.05]
+    assert summary.estimated == len(late)

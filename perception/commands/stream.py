@@ -509,64 +509,70 @@ def run(args) -> int:
 
 
 class LateStanceWindow:
-    """Capture trigger on the leg state: True while the camera has its late-stance view.
+    """Capture window on the leg states: True while the camera has its late-stance view.
 
-    Late stance: the foot is loaded (``stance``) and the thigh has extended behind the vertical by
-    at least ``thigh_extension_rad``; the camera on the thigh-side adapter then looks down at the
-    ground just ahead of the toe. The view is best near the thigh's greatest extension: as the hip
-    flexes towards toe-off the camera tilts up and near obstacles leave the frame, so the window
-    closes once the thigh has come back by ``rebound_rad`` from its greatest extension in this
-    stance. The default rebound, 0.01 rad (0.6 deg, several times a thigh IMU's noise), closes the
-    window about 0.13 s before toe-off in the simulated user's gait (synthetic: a 4 cm box 23 cm
-    ahead is measured to 0.5 cm until then and lost from the frame 20 ms later). Every frame in the
-    window is used; the controller holds the last one's estimate at toe-off. A missing leg state
-    is not a late stance (no frame is used without a pose).
+    Late stance is what :class:`perception.capture.LateStanceTrigger` says (stance by the ground
+    reaction force with hysteresis, at least ``min_stance_s`` into it, the thigh extended behind
+    the vertical). The window also closes once the thigh has flexed back by ``rebound_rad`` from
+    its greatest extension in this stance: as the hip flexes towards toe-off the camera tilts up
+    and near obstacles leave the frame (synthetic: a 4 cm box 23 cm ahead is measured to 0.5 cm
+    until about 0.13 s before toe-off and lost 20 ms later). The default 0.01 rad (0.6 deg) is
+    several times a thigh IMU's noise. Every frame in the window is used; the controller holds the
+    last one's estimate at toe-off. A missing leg state is not late stance (no frame is used
+    without a pose).
+
+    ``update(state)`` must see every leg state in time order (the stream registers it with the
+    leg-state source); ``window_at(state)`` answers for a frame taken at one of those states, as
+    it was decided then, so a frame processed a little later is judged as when it was taken.
 
     Examples
     --------
-    >>> w = LateStanceWindow()
-    >>> st = lambda t, pitch, stance=True: LegState(t, stance, pitch, 0.0, 0.1, 0.0, 600.0, 0.0, 0.0)
+    >>> from perception.capture import CaptureConfig
+    >>> w = LateStanceWindow(CaptureConfig(min_stance_s=0.0))
+    >>> st = lambda t, pitch, grf=600.0: LegState(t, grf > 50, pitch, 0.0, 0.1, 0.0, grf, 0.0, 0.0)
     >>> [w.update(st(0.01 * i, p)) for i, p in enumerate((0.2, -0.1, -0.3, -0.295, -0.28))]
     [False, True, True, True, False]
-    >>> w.window_at(st(0.03, -0.295)), w.update(st(0.05, 0.0, False))
+    >>> w.window_at(st(0.03, -0.295)), w.update(st(0.05, -0.2, 0.0))
     (True, False)
     """
 
-    def __init__(self, thigh_extension_rad: float = 0.05, rebound_rad: float = 0.01):
-        if not 0 <= thigh_extension_rad < 1.0:
-            raise ValueError(f"thigh_extension_rad: expected 0 to 1 rad, got {thigh_extension_rad!r}")
+    def __init__(self, capture_config=None, rebound_rad: float = 0.01):
+        from ..capture import CaptureConfig, LateStanceTrigger
+
         if not 0 < rebound_rad < 1.0:
             raise ValueError(f"rebound_rad: expected 0 to 1 rad, got {rebound_rad!r}")
-        self.thigh_extension_rad = thigh_extension_rad
+        self.capture_config = capture_config or CaptureConfig()
+        self._new_trigger = lambda: LateStanceTrigger(self.capture_config)
+        self.trigger = self._new_trigger()
         self.rebound_rad = rebound_rad
         self._min_pitch = math.inf
-        self._t = []        # this stance: state timestamps and the greatest extension up to each
-        self._mins = []
+        self._t = []        # timestamps of the states fed, and the decision for each
+        self._open = []
 
     def update(self, state) -> bool:
-        """Feed the next leg state (every state, in order); returns :meth:`window_at` of it."""
-        if state is None or not state.stance:
-            self._min_pitch = math.inf
-            self._t, self._mins = [], []
-            return False
-        self._min_pitch = min(self._min_pitch, state.thigh_pitch_rad)
+        """Feed the next leg state; returns whether a frame taken now is in the window."""
         if self._t and state.timestamp_s < self._t[-1]:
-            self._t, self._mins = [], []   # the clock went back: a new session
+            # The controller's clock went back (a new session): start afresh rather than fail.
+            self.trigger = self._new_trigger()
+            self._t, self._open = [], []
+        late = self.trigger.update(state)
+        if not self.trigger.in_stance:
+            self._min_pitch = math.inf
+        else:
+            self._min_pitch = min(self._min_pitch, state.thigh_pitch_rad)
+        is_open = bool(late and state.thigh_pitch_rad <= self._min_pitch + self.rebound_rad)
         self._t.append(state.timestamp_s)
-        self._mins.append(self._min_pitch)
+        self._open.append(is_open)
         if len(self._t) > 20000:
-            self._t, self._mins = self._t[-10000:], self._mins[-10000:]
-        return self.window_at(state)
+            self._t, self._open = self._t[-10000:], self._open[-10000:]
+        return is_open
 
     def window_at(self, state) -> bool:
-        """Is a frame taken at ``state`` in the window? Judged with the states up to that state's time,
-        so a frame processed a little later is judged as when it was taken."""
-        if state is None or not state.stance:
+        """The decision made when ``state`` was fed (False for a state never fed, or None)."""
+        if state is None:
             return False
-        p = state.thigh_pitch_rad
         i = bisect.bisect_right(self._t, state.timestamp_s + 1e-9) - 1
-        lowest = min(self._mins[i], p) if i >= 0 else p
-        return p <= -self.thigh_extension_rad and p <= lowest + self.rebound_rad
+        return bool(i >= 0 and abs(self._t[i] - state.timestamp_s) <= 1e-6 and self._open[i])
 
 
 def synthetic_source(course_path, legs, resolution=(848, 480), fps: float = 90, seed: int = 0, noise=None,
