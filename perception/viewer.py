@@ -540,7 +540,9 @@ def log_joint_frame(rec: rr.RecordingStream, frame: JointSpaceFrame, trajectory_
             rec.log(f"joint/{name}/fill", rr.LineStrips2D(hatch_polygon(outline, hatch_deg), colors=[color],
                                                           radii=_UI(2.0), draw_order=1.0))
         else:
-            rec.log(f"joint/{name}", rr.Clear(recursive=True))
+            # One row a joint frame on both entities, so an empty region reads as "empty now", not "unchanged".
+            rec.log(f"joint/{name}", rr.Clear(recursive=False))
+            rec.log(f"joint/{name}/fill", rr.Clear(recursive=False))
     p = _deg_y([[frame.theta_h_rad, frame.theta_k_rad]])[0]
     rec.log("joint/p", rr.Points2D([p], colors=[PHASE_COLORS[int(frame.phase)]], radii=_UI(6.0),
                                    labels=["P^t"], show_labels=True,
