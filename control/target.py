@@ -19,6 +19,10 @@ no estimate). The toe position at the frame's capture, which the message does no
 target's own toe position at that time (the controller knows where its foot stood). The link's
 watchdog (``--stale-ms``) counts the ticks at toe-off without fresh perception.
 
+Each trial simulates the last 0.3 s of stance; the target first holds the trial's first pose for
+``--preroll-ms`` (leg states at 1 kHz), standing for the earlier part of a real stance, so that
+perception's capture trigger (which wants 0.15 s of stance) sees late stance as it would.
+
 1 kHz in Python: each tick sleeps until shortly before its deadline and spins the rest; the
 summary gives the achieved tick rate, the period's jitter and the ticks that were late.
 """
@@ -54,6 +58,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--course", metavar="FILE", help="write the session's course (world boxes) for `stream --synthetic`")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate (default %(default)s)")
     p.add_argument("--stale-ms", type=float, default=300.0, help="link watchdog: perception older than this is stale")
+    p.add_argument("--preroll-ms", type=float, default=200.0,
+                   help="hold each trial's first (late-stance) pose this long first: the trials simulate only the "
+                        "last 0.3 s of stance, perception's capture trigger wants 0.15 s of stance (default %(default)s)")
     p.add_argument("--wait-s", type=float, default=10.0,
                    help="before the first step, wait up to this long for perception's first message (default %(default)s)")
     p.add_argument("--offline-compare", action="store_true",
@@ -312,7 +319,8 @@ class TargetSession:
     out : file for per-step lines (None: quiet)
     """
 
-    def __init__(self, link: TargetLink, specs, rate_hz: float = 1000.0, out=None, config=None, geometry=None):
+    def __init__(self, link: TargetLink, specs, rate_hz: float = 1000.0, out=None, config=None, geometry=None,
+                 preroll_s: float = 0.2):
         from perception.leg import LegGeometry
 
         from .controller import ControllerConfig
@@ -325,6 +333,9 @@ class TargetSession:
         self.geometry = geometry or LegGeometry()
         self.summary = TargetSummary()
         self.stop_event = threading.Event()
+        if not 0 <= preroll_s <= 2.0:
+            raise ValueError(f"preroll_s: expected 0 to 2 s, got {preroll_s!r}")
+        self.preroll_s = float(preroll_s)
 
     def wait_for_perception(self, timeout_s: float, clock) -> bool:
         """Send standing leg states until perception's first message arrives (or the timeout)."""
@@ -369,16 +380,26 @@ class TargetSession:
                 ctl = LinkController(SwingController(self.config, g), link, step_start)
 
                 def on_tick(sensors, cmd, user, ctx=ctx, x0=x0, ctl=ctl):
-                    if ctx["offset"] is None:
-                        ctx["offset"] = clock.now_s() - sensors.time_s
-                    t_ctl = sensors.time_s + ctx["offset"]
                     toe = foot_points(sensors.hip_angle_rad, sensors.knee_angle_rad, sensors.ankle_angle_rad,
                                       sensors.hip_x_m, sensors.hip_z_m, g)["toe"]
-                    link.remember_toe(t_ctl, toe)
                     knee = min(max(sensors.knee_angle_rad, -0.2), math.radians(120))
-                    state = LegState(t_ctl, sensors.grf_n > thr, sensors.hip_angle_rad, 0.0, knee,
-                                     sensors.ankle_angle_rad, sensors.grf_n, x0 + float(toe[0]), float(toe[1]))
-                    link.send_leg_state(state)
+
+                    def state_at(t):
+                        return LegState(t, sensors.grf_n > thr, sensors.hip_angle_rad, 0.0, knee, sensors.ankle_angle_rad,
+                                        sensors.grf_n, x0 + float(toe[0]), float(toe[1]))
+
+                    if ctx["offset"] is None:
+                        # The trial simulates only the end of stance: hold its first pose for the pre-roll, as
+                        # the earlier part of a real stance (perception's trigger wants some stance first).
+                        for _ in range(int(round(self.preroll_s * self.rate_hz))):
+                            t = clock.now_s()
+                            link.remember_toe(t, toe)
+                            link.send_leg_state(state_at(t))
+                            clock.wait_next()
+                        ctx["offset"] = clock.now_s() - sensors.time_s
+                    t_ctl = sensors.time_s + ctx["offset"]
+                    link.remember_toe(t_ctl, toe)
+                    link.send_leg_state(state_at(t_ctl))
                     if cmd.mode == "swing" and not ctx["toe_off_checked"]:
                         ctx["toe_off_checked"] = True
                         ctx["toe_off_t"] = sensors.time_s
@@ -434,7 +455,8 @@ def run(args) -> int:
     endpoint = UdpEndpoint(listen, peer=to)
     try:
         link = TargetLink(endpoint, stale_after_s=args.stale_ms / 1e3)
-        session = TargetSession(link, specs, args.rate_hz, out=None if args.quiet else sys.stdout)
+        session = TargetSession(link, specs, args.rate_hz, out=None if args.quiet else sys.stdout,
+                                preroll_s=args.preroll_ms / 1e3)
         # Ctrl-C and SIGTERM end the session cleanly, with its summary (a handler of our own, also
         # where the shell started us with SIGINT ignored).
         prev = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
