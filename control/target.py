@@ -125,8 +125,6 @@ class TargetLink:
         Messages whose frame was captured before ``not_before_s`` (controller clock) are ignored:
         they belong to an earlier step.
         """
-        from perception.obstacle import ObstacleEstimate
-
         out = []
         for d in self.endpoint.drain():
             m = self.receiver.feed(d)

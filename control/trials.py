@@ -232,7 +232,6 @@ class PlannerController(_TimedSwing):
             nominal.advance((0.0, 0.0), (0.0, 0.0))
         dx, dz = s.hip_x_m - nominal.hip_x_m, s.hip_z_m - nominal.hip_z_m
         ts, plan = [], []
-        x_end = math.inf
         while nominal.time_s < self.swing_s:
             nominal.advance((0.0, 0.0), (0.0, 0.0))
             tau = nominal.time_s

@@ -23,7 +23,6 @@ the JSON under the entry point's name.
 from __future__ import annotations
 
 import inspect
-import math
 import time
 from dataclasses import dataclass, replace
 

@@ -8,9 +8,8 @@ from a real device reads back unchanged.
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -106,13 +105,10 @@ class Intrinsics:
     @classmethod
     def from_json(cls, path) -> "Intrinsics":
         """Read a JSON file with RealSense field names; errors name the file."""
+        from .jsonio import load_json
+
         path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise FileNotFoundError(f"intrinsics file not found: {path}") from None
-        except json.JSONDecodeError as e:
-            raise ValueError(f"intrinsics file {path}: not valid JSON ({e})") from None
+        d = load_json(path, "intrinsics file")
         try:
             return cls.from_dict(d)
         except ValueError as e:

@@ -17,7 +17,7 @@ Both perception (camera pose from the leg) and control (the two-link swing model
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

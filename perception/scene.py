@@ -8,7 +8,7 @@ frame; a step is a long box, a staircase a sequence of boxes. The D435 error mod
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

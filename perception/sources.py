@@ -31,13 +31,14 @@ import json
 import math
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
 from .camera import Intrinsics
+from .jsonio import load_json
 from .leg import LegState
 
 RECORDING_SUFFIXES = (".db3", ".bag")
@@ -601,8 +602,6 @@ class LiveSource(_RealSenseSource):
         return devs, serials
 
     def _pick_device(self):
-        import pyrealsense2 as rs
-
         devs, serials = self._connected()
         if not devs:
             raise SourceError("no RealSense device connected (librealsense sees 0 devices): plug in a "
@@ -856,12 +855,7 @@ def load_course(path) -> tuple:
     from .scene import Box
 
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"course file not found: {path} (write one with stepsight controller --course)") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"course file {path}: not valid JSON ({e})") from None
+    doc = load_json(path, "course file", " (write one with stepsight controller --course)")
     if not isinstance(doc, dict) or not isinstance(doc.get("steps"), list):
         raise ValueError(f"course file {path}: expected an object with a 'steps' list")
     out = []

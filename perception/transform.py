@@ -25,12 +25,12 @@ pose source (the pipeline itself never guesses a pose).
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
+from .jsonio import load_json
 from .leg import CameraMount, LegGeometry, LegState, quat_wxyz_to_matrix, thigh_pitch_from_rotation, world_from_camera_leg
 
 #: Standard gravity (m/s^2).
@@ -96,12 +96,7 @@ def load_pose_json(path) -> np.ndarray:
     Errors name the file and the problem.
     """
     path = Path(path)
-    try:
-        d = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"pose file not found: {path}") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"pose file {path}: not valid JSON ({e})") from None
+    d = load_json(path, "pose file")
     if isinstance(d, dict):
         if "T_world_camera" not in d:
             raise ValueError(f"pose file {path}: expected a list of 4 rows or an object with 'T_world_camera', "

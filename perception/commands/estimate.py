@@ -145,12 +145,9 @@ def load_leg(path: Path):
     """(LegState, LegGeometry, CameraMount, thigh_quat or None) from a leg JSON file."""
     from ..leg import CameraMount, LegGeometry, LegState
 
-    try:
-        d = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"leg file not found: {path}") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"leg file {path}: not valid JSON ({e})") from None
+    from ..jsonio import load_json
+
+    d = load_json(path, "leg file")
     if not isinstance(d, dict):
         raise ValueError(f"leg file {path}: expected a JSON object")
     state_d = d.get("state", d)

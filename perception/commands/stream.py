@@ -445,7 +445,7 @@ def run(args) -> int:
 
     if args.make_recording:
         from ..camera import Intrinsics
-        from ..sources import legstates_path, write_synthetic_recording
+        from ..sources import write_synthetic_recording
 
         if not 1 <= args.steps <= 1000:
             raise CommandError(f"--steps: expected 1 to 1000, got {args.steps}")
