@@ -29,8 +29,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .camera import Intrinsics, block_rays, pixel_rays
-from .keypoints import quantile_init
 from .leg import world_from_camera_leg
+from .keypoints import quantile_init
 from .obstacle import extract_obstacle
 from .pipeline import PipelineConfig, estimate_obstacle
 from .scene import Box, Scene, raycast_depth, staircase
@@ -84,8 +84,14 @@ def bench_frames(n_scenes: int = 24, seed: int = 1, noisy: bool = True, intrinsi
 
 
 def reference_estimate(depth: np.ndarray, intr: Intrinsics, world_from_camera: np.ndarray, toe_xz_m,
-                       config: PipelineConfig = PipelineConfig(), *, foot_y_m: float = 0.0):
+                       config: PipelineConfig = PipelineConfig(), *, foot_y_m: float = 0.0,
+                       kmeans_init: str = "k-means++"):
     """The obvious implementation: Open3D cloud of every pixel, transform, crop, KMeans on all points.
+
+    ``kmeans_init="k-means++"`` is scikit-learn's default (the timed reference);
+    ``"quantile"`` starts K-means where the pipeline does, so that a comparison of results
+    isolates the pipeline's shortcuts (block selection, pixel stride, pre-binning) from the local
+    optimum K-means happens to reach.
 
     Returns (ObstacleEstimate, timings_ms dict).
     """
@@ -109,8 +115,11 @@ def reference_estimate(depth: np.ndarray, intr: Intrinsics, world_from_camera: n
     t3 = time.perf_counter()
     xz = pts[:, (0, 2)]
     t4 = time.perf_counter()
-    init = quantile_init(xz, np.ones(len(xz)), config.n_clusters)
-    km = KMeans(n_clusters=len(init), init=init, n_init=1).fit(xz)
+    if kmeans_init == "quantile":
+        init = quantile_init(xz, np.ones(len(xz)), config.n_clusters)
+        km = KMeans(n_clusters=len(init), init=init, n_init=1).fit(xz)
+    else:  # scikit-learn's defaults (k-means++, n_init="auto"), seeded so that runs repeat
+        km = KMeans(n_clusters=min(config.n_clusters, len(xz)), random_state=0).fit(xz)
     kp = km.cluster_centers_[np.argsort(km.cluster_centers_[:, 0])]
     t5 = time.perf_counter()
     est = extract_obstacle(kp, toe_xz_m, xz, config.extraction())
@@ -178,7 +187,9 @@ def run_perception_benchmark(quick: bool = False, seed: int = 1, repeats: int | 
             ref_wall.append((time.perf_counter() - t) * 1e3)
             ref_cpu.append((time.thread_time() - c) * 1e3)
             ref_t.append(tr)
-            ref_est.append((er, reference_extract_refined(er, f, intr)))
+            eq, _ = reference_estimate(f.depth, intr, f.world_from_camera, f.toe_xz_m, kmeans_init="quantile")
+            ref_est.append({"k-means++": (er, reference_extract_refined(er, f, intr)),
+                            "quantile": (eq, reference_extract_refined(eq, f, intr))})
             if progress:
                 progress(i + 1, len(frames))
 
@@ -198,22 +209,24 @@ def run_perception_benchmark(quick: bool = False, seed: int = 1, repeats: int | 
                             "cpu_median_ms": float(np.median(cpu[name])),
                             "stages": _stage_table(timings[name])} for name in variants},
     })
-    acc = {}
-    for name in variants:
-        mode = variants[name].mode
-        dz, dx, n = [], [], 0
-        for f, e, (er_paper, er_refined) in zip(frames, results[name], ref_est):
-            if f.noisy:
-                continue
-            er = er_paper if mode == "paper" else er_refined
-            if e.valid and er.valid:
-                dz.append(abs(e.z_m - er.z_m))
-                dx.append(abs(e.x_c - er.x_c))
-                n += 1
-        acc[name] = {"frames": n, "max_abs_dz_m_mm": 1e3 * max(dz, default=0.0),
-                     "max_abs_dx_c_mm": 1e3 * max(dx, default=0.0),
-                     "median_abs_dx_c_mm": 1e3 * float(np.median(dx)) if dx else 0.0}
-    out["accuracy_vs_reference_noise_free"] = acc
+    for key, init in (("accuracy_vs_reference_noise_free", "k-means++"),
+                      ("accuracy_vs_reference_same_init_noise_free", "quantile")):
+        acc = {}
+        for name in variants:
+            mode = variants[name].mode
+            dz, dx, n = [], [], 0
+            for f, e, refs in zip(frames, results[name], ref_est):
+                if f.noisy:
+                    continue
+                er = refs[init][0] if mode == "paper" else refs[init][1]
+                if e.valid and er.valid:
+                    dz.append(abs(e.z_m - er.z_m))
+                    dx.append(abs(e.x_c - er.x_c))
+                    n += 1
+            acc[name] = {"frames": n, "max_abs_dz_m_mm": 1e3 * max(dz, default=0.0),
+                         "max_abs_dx_c_mm": 1e3 * max(dx, default=0.0),
+                         "median_abs_dx_c_mm": 1e3 * float(np.median(dx)) if dx else 0.0}
+        out[key] = acc
     return out
 
 
@@ -258,7 +271,7 @@ def format_report(perception: dict, others: dict | None = None) -> str:
              f"{p['noise_free_frames']} noise-free + the same with D435 noise; {p['repeats']} repeats; single thread)",
              f"  pipeline  median {p['pipeline_median_ms']:.3f} ms  p99 {p['pipeline_p99_ms']:.3f} ms  ({p['pipeline_config']})",
              f"  reference median {p['reference_median_ms']:.2f} ms  p99 {p['reference_p99_ms']:.2f} ms  "
-             f"(Open3D create_from_depth_image + transform + crop, KMeans on all points)",
+             f"(Open3D create_from_depth_image + transform + crop, scikit-learn's default KMeans on all points)",
              f"  speed-up  {p['speedup']:.1f}x",
              f"  thread CPU time: pipeline median {p['pipeline_cpu_median_ms']:.3f} ms  p99 {p['pipeline_cpu_p99_ms']:.3f} ms, "
              f"reference median {p['reference_cpu_median_ms']:.2f} ms, ratio {p['speedup_cpu']:.1f}x", "", "  stage         pipeline median / p99 ms   reference median / p99 ms"]
@@ -267,11 +280,14 @@ def format_report(perception: dict, others: dict | None = None) -> str:
         a = f"{ps[k]['median_ms']:8.3f} / {ps[k]['p99_ms']:7.3f}" if k in ps else " " * 18
         b = f"{rs[k]['median_ms']:8.3f} / {rs[k]['p99_ms']:7.3f}" if k in rs else ""
         lines.append(f"  {k:<12}  {a}          {b}")
-    lines += ["", "  variant                 median ms   p99 ms   cpu ms   speed-up   max|dz_m| mm   max|dx_c| mm (vs reference, noise-free)"]
+    lines += ["", "  max |difference| from the reference on noise-free frames, mm: z_m / x_c against the timed reference"
+                  " (k-means++), and against the same reference started where the pipeline starts K-means",
+              "  variant                 median ms   p99 ms   cpu ms   speed-up   k-means++ z / x_c    same init z / x_c"]
     for name, v in p["variants"].items():
         a = p["accuracy_vs_reference_noise_free"][name]
+        b = p["accuracy_vs_reference_same_init_noise_free"][name]
         lines.append(f"  {name:<22}  {v['median_ms']:8.3f}  {v['p99_ms']:7.3f}  {v['cpu_median_ms']:7.3f}   {v['speedup']:7.1f}x   "
-                     f"{a['max_abs_dz_m_mm']:10.2f}   {a['max_abs_dx_c_mm']:10.2f}")
+                     f"{a['max_abs_dz_m_mm']:7.2f} / {a['max_abs_dx_c_mm']:6.2f}    {b['max_abs_dz_m_mm']:7.2f} / {b['max_abs_dx_c_mm']:6.2f}")
     for name, figs in (others or {}).items():
         lines += ["", f"{name} benchmark"]
         for k, v in figs.items():
