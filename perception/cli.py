@@ -31,8 +31,26 @@ def build_parser() -> argparse.ArgumentParser:
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         importlib.import_module(f"{commands.__name__}.{info.name}").register(sub)
     for ep in entry_points(group="stepsight.commands"):
-        ep.load()(sub)
+        try:
+            register = ep.load()
+        except Exception as e:  # noqa: BLE001 - reported on use, below
+            # A broken plug-in must not take `stepsight estimate` down with it; its own command says why.
+            _register_unavailable(sub, ep, e)
+            continue
+        register(sub)
     return parser
+
+
+def _register_unavailable(sub, ep, error: Exception) -> None:
+    why = f"could not load {ep.value}: {type(error).__name__}: {error}"
+    # No option prefix: whatever the user typed after the name is taken, so the reason is what they see.
+    p = sub.add_parser(ep.name, help=f"(unavailable: {why})", add_help=False, prefix_chars="\x00")
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+
+    def run(args):
+        raise CommandError(f"this command is unavailable: {why}")
+
+    p.set_defaults(func=run)
 
 
 def main(argv=None) -> int:

@@ -212,6 +212,8 @@ def run(args) -> int:
     if args.refine_ground:
         T, correction = refine_with_ground(T, _camera_points(depth, intr), toe, foot_y)
 
+    import sklearn.cluster  # noqa: F401  (imported here so the stage timings below are the pipeline's, not the import's)
+
     est = estimate_obstacle(depth, intr, T, toe, PipelineConfig(mode=args.mode), foot_y_m=foot_y, timestamp_s=ts)
     print(format_summary(est, args.input, correction))
     if args.json:
@@ -245,5 +247,5 @@ def format_summary(est, source: str = "", correction=None) -> str:
     if est.n_points:
         lines.append("  points: " + ", ".join(f"{k} {v}" for k, v in est.n_points.items()))
     if est.timings_ms:
-        lines.append(f"  time: {est.timings_ms.get('total', 0.0):.2f} ms")
+        lines.append(f"  time: {est.timings_ms.get('total', 0.0):.2f} ms (this one cold call; `stepsight bench` times the steady state)")
     return "\n".join(lines)
