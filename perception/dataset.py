@@ -354,7 +354,13 @@ def make_dataset(out_dir, preset: str, n_samples: int, seed: int, *, frames_per_
 
 
 # ----------------------------------------------------------------------------- evaluation
-def _load_depth_image(path: Path):
+def load_depth_image(path: Path):
+    """A sample's depth image: 16-bit PNG or ``.npy`` counts, or a float ``.npy`` in metres.
+
+    Returns
+    -------
+    depth : (H, W) uint16 counts or float metres, as stored
+    """
     if not path.is_file():
         raise FileNotFoundError(f"depth image not found: {path}")
     if path.suffix == ".npy":
@@ -373,8 +379,13 @@ def _load_depth_image(path: Path):
 _POINT_RAYS: dict = {}
 
 
-def _ground_points(depth, intr: Intrinsics, step: int = 4) -> np.ndarray:
-    """Camera-frame points of every ``step``-th pixel with depth (for the accelerometer pose's RANSAC)."""
+def ground_points(depth, intr: Intrinsics, step: int = 4) -> np.ndarray:
+    """Camera-frame points of every ``step``-th pixel with depth, for the accelerometer pose's RANSAC.
+
+    Returns
+    -------
+    points_camera : (N, 3) float64, metres, camera optical frame (depth 0.17 to 3 m)
+    """
     from .camera import pixel_rays
 
     key = (intr, step)
@@ -389,8 +400,11 @@ def _ground_points(depth, intr: Intrinsics, step: int = 4) -> np.ndarray:
     return rays[ok] * d[ok, None]
 
 
-def _accel_at(accel, t_s: float) -> np.ndarray | None:
-    """Mean accelerometer sample over ``ACCEL_WINDOW_S`` ending at ``t_s`` (the nearest if none is inside)."""
+def accel_at(accel, t_s: float) -> np.ndarray | None:
+    """Mean accelerometer sample over ``ACCEL_WINDOW_S`` ending at ``t_s`` (the nearest if none is inside).
+
+    ``accel`` is a list of ``(t_s, (ax, ay, az))`` in m/s^2, camera frame; None when it is empty.
+    """
     if not accel:
         return None
     ts = np.array([t for t, _ in accel])
@@ -401,8 +415,15 @@ def _accel_at(accel, t_s: float) -> np.ndarray | None:
     return vs[m].mean(axis=0)
 
 
-def _pose_for(sample: Sample, pose: str, depth, intr, accel, ts, geometry, mount):
-    """(world_from_camera, toe_xz, foot_y) for a pose source; raises ValueError with a reason."""
+def pose_for(sample: Sample, pose: str, depth, intr, accel, ts, geometry, mount):
+    """The pose a sample is evaluated with: ``(world_from_camera, toe_xz_m, foot_y_m)``.
+
+    ``pose`` is ``"gt"`` (the label), ``"leg"`` (the recorded leg state through the stance chain),
+    ``"accel"`` (tilt and height from the ground plane the toe stands on, the accelerometer picking
+    candidate planes) or ``"accel-raw"`` (tilt from the accelerometer alone). The viewer uses this
+    same function so that it shows what ``eval`` measured. Raises ValueError with a reason
+    (``no_leg_state``, ``no_accel_samples``).
+    """
     from .transform import world_from_camera_from_accel, world_from_camera_from_leg
 
     toe = np.array(sample.toe_m, float)
@@ -416,10 +437,10 @@ def _pose_for(sample: Sample, pose: str, depth, intr, accel, ts, geometry, mount
     T_leg = world_from_camera_from_leg(sample.leg, geometry, mount)
     if pose == "leg":
         return T_leg, np.array([sample.leg.toe_x_m, sample.leg.toe_z_m]), sample.leg.foot_y_m
-    a = _accel_at(accel, ts)
+    a = accel_at(accel, ts)
     if a is None:
         raise ValueError("no_accel_samples")
-    points = _ground_points(depth, intr)
+    points = ground_points(depth, intr)
     # the toe's place relative to the camera comes from the leg (the accelerometer cannot see it)
     toe_cam = np.linalg.inv(T_leg) @ np.array([sample.leg.toe_x_m, sample.leg.foot_y_m, sample.leg.toe_z_m, 1.0])
     if pose == "accel-raw":
@@ -522,7 +543,7 @@ def _eval_group(samples, pose: str, mode: str, geometry, mount) -> list:
                 ts = s.timestamp_s if s.timestamp_s is not None else ts
                 sintr = intr
             else:
-                depth = _load_depth_image(s.depth)
+                depth = load_depth_image(s.depth)
                 sintr = s.intrinsics
                 ts = s.timestamp_s or 0.0
                 if depth.shape != (sintr.height, sintr.width):
@@ -534,7 +555,7 @@ def _eval_group(samples, pose: str, mode: str, geometry, mount) -> list:
             continue
         t1 = time.perf_counter()
         try:
-            T, toe, foot_y = _pose_for(s, pose, depth, sintr, accel, ts, geometry, mount)
+            T, toe, foot_y = pose_for(s, pose, depth, sintr, accel, ts, geometry, mount)
         except ValueError as e:  # GroundPlaneError is a ValueError
             rec.update(status="invalid", reason=f"pose_{pose}: {e}", pose_s=time.perf_counter() - t1)
             out.append(rec)

@@ -230,13 +230,13 @@ def _pose_source(args, recording):
         ts = np.array([s.timestamp_s for s in states])
 
         def pose(t, depth, intr):
-            a = ds._accel_at(recording.accel, t)
+            a = ds.accel_at(recording.accel, t)
             if not states:  # no leg: the accelerometer's tilt alone (off by the leg's motion in late stance)
-                return world_from_camera_from_accel(a, ds._ground_points(depth, intr)), toe_default, foot_default, None
+                return world_from_camera_from_accel(a, ds.ground_points(depth, intr)), toe_default, foot_default, None
             s = states[max(int(np.searchsorted(ts, t, side="right")) - 1, 0)]
             probe = ds.Sample(id=str(t), label=ds.Label("level", False, 0.0, 0.0, 0.0, 0.0, False),
                               toe_m=(s.toe_x_m, s.toe_z_m), foot_y_m=s.foot_y_m, leg=s)
-            T, toe, foot_y = ds._pose_for(probe, "accel", depth, intr, recording.accel, t, LegGeometry(), CameraMount())
+            T, toe, foot_y = ds.pose_for(probe, "accel", depth, intr, recording.accel, t, LegGeometry(), CameraMount())
             return T, (float(toe[0]), float(toe[1])), float(foot_y), None
         return pose
 
@@ -351,9 +351,9 @@ def log_dataset(rec, root, args, config=None) -> dict:
                 ts, depth = r.depth_frames[sample.frame]
                 intr, accel = r.intrinsics, r.accel
             else:
-                depth, intr, accel, ts = ds._load_depth_image(sample.depth), sample.intrinsics, [], 0.0
+                depth, intr, accel, ts = ds.load_depth_image(sample.depth), sample.intrinsics, [], 0.0
             ts = sample.timestamp_s if sample.timestamp_s is not None else ts
-            T, toe, foot_y = ds._pose_for(sample, pose, depth, intr, accel, ts, data.geometry, data.mount)
+            T, toe, foot_y = ds.pose_for(sample, pose, depth, intr, accel, ts, data.geometry, data.mount)
         except (FileNotFoundError, RecordingError, RuntimeError, ValueError) as e:
             viewer.log_text(rec, "log/estimate", f"{desc}: skipped ({e})")
             skipped += 1
