@@ -327,6 +327,11 @@ class SwingController:
         self.fault_count = 0
 
     # ------------------------------------------------------------------ perception input
+    @property
+    def mz_hip_z_m(self) -> float | None:
+        """Hip height M_z^t is computed for while frozen (phase two once b' < 0), else None (the current hip)."""
+        return self._z_h_mz if self._mz_frozen else None
+
     def set_obstacle(self, estimate: ObstacleEstimate | None, received_at_s: float) -> None:
         """Give the controller the latest obstacle estimate, stamped with the controller-clock time it arrived.
 

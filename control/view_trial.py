@@ -174,7 +174,7 @@ def record_trial(spec: TrialSpec, estimate=None, perception: str = "camera", see
             return
         last[0] = s.time_s
         # The controller freezes the hip height used for M_z once b' < 0 (paper, phase two).
-        z_h_mz = ctl._z_h_mz if getattr(ctl, "_mz_frozen", False) else s.hip_z_m
+        z_h_mz = ctl.mz_hip_z_m if ctl.mz_hip_z_m is not None else s.hip_z_m
         st, b, slope = mz_boundary(s.hip_angle_rad, z_h_mz, ctl.z_m, model)
         edge_st, edge = mx_edge(s.knee_angle_rad, s.hip_x_m, ctl.x_obs, model)
         frames.append((dict(time_s=s.time_s, theta_h_rad=s.hip_angle_rad, theta_k_rad=s.knee_angle_rad,

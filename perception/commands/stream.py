@@ -351,9 +351,11 @@ class StreamSession:
         lat = s.latency_ms[-200:]
         med = f"{np.median(lat):.1f}" if lat else "-"
         p99 = f"{np.percentile(lat, 99):.1f}" if lat else "-"
-        self.out.write(f"\r[stream {time.perf_counter() - t_start:6.1f} s] {st.fps():5.1f} fps  frames {st.frames_in}  "
-                       f"dropped {st.dropped}  estimates {s.estimated} (valid {s.valid})  latency median {med} ms "
-                       f"p99 {p99} ms  sent {s.sent}   ")
+        # One line rewritten in place on a terminal; a line each in a log file.
+        tty = getattr(self.out, "isatty", lambda: False)()
+        self.out.write(("\r" if tty else "") + f"[stream {time.perf_counter() - t_start:6.1f} s] {st.fps():5.1f} fps  "
+                       f"frames {st.frames_in}  dropped {st.dropped}  estimates {s.estimated} (valid {s.valid})  "
+                       f"latency median {med} ms p99 {p99} ms (last 200)  sent {s.sent}" + ("   " if tty else "\n"))
         self.out.flush()
 
     def warm_up(self, intrinsics=None) -> float:
