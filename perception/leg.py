@@ -177,6 +177,13 @@ def world_from_thigh_rotation(theta_h_rad: float, roll_rad: float = 0.0) -> np.n
     """Thigh orientation from the IMU's pitch (= hip angle, flexion +) and roll (about world x).
 
     Flexion turns the thigh's z axis (knee to hip) backwards: a rotation of ``-theta_h`` about y.
+    Roll is right-handed about world x: positive lifts the thigh's left side.
+
+    Examples
+    --------
+    >>> R = world_from_thigh_rotation(0.0, 0.1)
+    >>> bool(R[2, 1] > 0)  # the thigh's left axis (y) points up a little
+    True
     """
     return rot_x(roll_rad) @ rot_y(-theta_h_rad)
 
@@ -245,7 +252,8 @@ class LegState:
     thigh_pitch_rad : float
         Hip angle theta_h from the thigh IMU (flexion +).
     thigh_roll_rad : float
-        Thigh roll about the world x axis (left side down +).
+        Thigh roll: right-handed rotation about the world x axis (forward), so positive lifts the
+        thigh's left side and lowers its right side.
     knee_rad : float
         Knee flexion theta_k (0 straight).
     ankle_rad : float

@@ -87,6 +87,10 @@ class ObstacleEstimate:
             v = getattr(self, name)
             if not math.isfinite(v):
                 raise ValueError(f"ObstacleEstimate.{name}: must be finite, got {v!r}")
+        toe = np.asarray(self.toe_xz_m, dtype=np.float64)
+        if toe.shape != (2,) or not np.all(np.isfinite(toe)):
+            raise ValueError(f"ObstacleEstimate.toe_xz_m: expected 2 finite numbers (x, z), got {self.toe_xz_m!r}")
+        object.__setattr__(self, "toe_xz_m", toe)
         if self.valid and self.reason != "ok":
             raise ValueError(f"ObstacleEstimate: valid result must have reason 'ok', got {self.reason!r}")
         if not self.valid and self.reason == "ok":
@@ -95,11 +99,16 @@ class ObstacleEstimate:
     @classmethod
     def invalid(cls, reason: str, toe_xz_m=(0.0, 0.0), timestamp_s: float = 0.0, mode: str = "paper",
                 n_points=None, timings_ms=None) -> "ObstacleEstimate":
-        """A result that says the frame could not be used; z_m/x_c hold the level-walking fallback."""
+        """A result that says the frame could not be used; z_m/x_c hold the level-walking fallback.
+
+        A toe that is not 2 finite numbers is replaced by the ground origin (the reason says what failed).
+        """
         toe = np.asarray(toe_xz_m, dtype=np.float64)
-        z_t = float(toe[1]) if np.all(np.isfinite(toe)) else 0.0
+        if toe.shape != (2,) or not np.all(np.isfinite(toe)):
+            toe = np.zeros(2)
+        z_t = float(toe[1])
         return cls(z_m=z_t + DELTA_M, x_c=FALLBACK_X_C_M, z_m_raw=z_t, x_c_raw=FALLBACK_X_C_M, fallback=True,
-                   valid=False, reason=reason, toe_xz_m=np.where(np.isfinite(toe), toe, 0.0),
+                   valid=False, reason=reason, toe_xz_m=toe,
                    timestamp_s=float(timestamp_s) if math.isfinite(timestamp_s) else 0.0, mode=mode,
                    n_points=dict(n_points or {}), timings_ms=dict(timings_ms or {}))
 

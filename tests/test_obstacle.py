@@ -112,3 +112,12 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="delta_m"):
         ExtractionConfig(delta_m=-0.01)
     assert Rise(0.1, 0.4, 0.3).tread_m == 0.3
+
+
+def test_estimate_rejects_a_non_finite_or_misshapen_toe():
+    for toe in ([np.nan, 0.0], [0.0, np.inf], [0.0, 0.0, 0.0]):
+        with pytest.raises(ValueError, match="toe_xz_m: expected 2 finite numbers"):
+            ObstacleEstimate(z_m=0.09, x_c=0.4, z_m_raw=0.08, x_c_raw=0.4, fallback=False, valid=True,
+                             reason="ok", toe_xz_m=np.array(toe))
+    e = ObstacleEstimate.invalid("nan_toe", toe_xz_m=[np.nan, 0.1])
+    assert not e.valid and np.all(np.isfinite(e.toe_xz_m)) and np.isfinite(e.z_m)
