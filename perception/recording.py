@@ -184,13 +184,14 @@ def _write_db3(path, intr, depth_frames, accel, gyro, fps, accel_fps, gyro_fps, 
             ms.intrinsics = mi
             profiles.append(motion.add_motion_stream(ms, True).as_motion_stream_profile())
     recorder = rs.recorder(str(path), dev)
-    depth.open(depth_profile)
-    depth.start(lambda f: None)
-    if motion is not None:
-        motion.open(profiles)
-        motion.start(lambda f: None)
+    started = []  # sensors to stop and close, whatever fails from here on (the file must be closed)
     keep = []  # the SDK reads the pixels after on_video_frame returns: keep them alive
     try:
+        for sensor, prof in ((depth, depth_profile), (motion, profiles)):
+            if sensor is not None:
+                sensor.open(prof)
+                sensor.start(lambda f: None)
+                started.append(sensor)
         for t, kind, i, val in _merged_events(depth_frames, accel, gyro):
             if kind == 0:
                 img = np.ascontiguousarray(val, dtype=np.uint16)
@@ -209,11 +210,9 @@ def _write_db3(path, intr, depth_frames, accel, gyro, fps, accel_fps, gyro_fps, 
                 f.profile = profiles[kind - 1]
                 motion.on_motion_frame(f)
     finally:
-        depth.stop()
-        depth.close()
-        if motion is not None:
-            motion.stop()
-            motion.close()
+        for sensor in started:
+            sensor.stop()
+            sensor.close()
         # pausing the recorder and dropping it is what closes the file
         recorder.pause()
         del recorder

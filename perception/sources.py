@@ -492,7 +492,11 @@ class PlaybackSource(_RealSenseSource):
         # Playback starts with the first sensor started: hold it until both are, so that neither
         # stream loses its first samples.
         pb.pause()
-        self._open_sensors(dev, profile)
+        try:
+            self._open_sensors(dev, profile)
+        except BaseException:
+            self.stop()  # a sensor opened before the failure must not keep streaming into our callbacks
+            raise
         pb.resume()
         return self
 
@@ -644,7 +648,11 @@ class LiveSource(_RealSenseSource):
         self._slot.reopen()
         self._stopping = False
         self.started = True
-        self._open_sensors(dev, profile)
+        try:
+            self._open_sensors(dev, profile)
+        except BaseException:
+            self.stop()  # a sensor opened before the failure must not keep streaming into our callbacks
+            raise
         return self
 
     def peek_intrinsics(self) -> Intrinsics:

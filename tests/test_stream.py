@@ -263,3 +263,36 @@ def test_default_trigger_uses_late_stance_frames_only(session_rec):
     late = [st for st in states if st.stance and st.timestamp_s - onset[st.timestamp_s] >= 0.15
             and st.thigh_pitch_rad <= -0.05]
     assert summary.estimated == len(late)
+
+
+class _CorruptingSource:
+    """A real playback source whose third frame arrives truncated (a corrupt frame)."""
+
+    def __init__(self, inner):
+        self.inner, self.n = inner, 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def read(self, timeout_s=None):
+        from dataclasses import replace
+
+        f = self.inner.read(timeout_s)
+        if f is not None:
+            self.n += 1
+            if self.n == 3:
+                f = replace(f, depth=f.depth[:-7])
+        return f
+
+
+def test_a_corrupt_frame_is_reported_and_skipped_and_the_stream_goes_on(session_rec):
+    states = read_legstates(legstates_path(session_rec))
+    src = _CorruptingSource(PlaybackSource(session_rec, real_time=False))
+    s, rx_ep, tx = _session(src, RecordedLegStates(states))
+    summary = s.run()
+    rx_ep.close()
+    tx.close()
+    assert summary.end == "end of source"
+    assert len(summary.frame_errors) == 1 and "ValueError" in summary.frame_errors[0]
+    assert summary.estimated == summary.source["frames_in"] - 1 >= 9   # every other frame was estimated
+    assert "frames skipped after an error: 1" in summary.text()

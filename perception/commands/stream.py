@@ -207,6 +207,7 @@ class StreamSummary:
     not_triggered: int = 0
     sent: int = 0
     heartbeats: int = 0
+    frame_errors: list = field(default_factory=list)
     stale_sent: int = 0
     send_errors: int = 0
     latency_ms: list = field(default_factory=list)
@@ -248,6 +249,8 @@ class StreamSummary:
                          f"{ls['pipeline_median_ms']:.2f} ms, p99 {ls['pipeline_p99_ms']:.2f} ms)")
         if self.legs:
             lines.append(f"  leg states: {self.legs}")
+        if self.frame_errors:
+            lines.append(f"  frames skipped after an error: {len(self.frame_errors)} (first: {self.frame_errors[0]})")
         return "\n".join(lines)
 
 
@@ -403,7 +406,10 @@ class StreamSession:
                 if frame is not None:
                     if frame.leg_state is None:
                         self.legs.poll()  # states that came while waiting for the frame
-                    self.process(frame)
+                    try:
+                        self.process(frame)
+                    except Exception as e:  # noqa: BLE001 - one bad frame is reported and skipped, the stream goes on
+                        self.summary.frame_errors.append(f"frame {frame.frame_number}: {type(e).__name__}: {e}")
                 elif self.source.stats.eof:
                     end = "end of source"
                     break
