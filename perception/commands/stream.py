@@ -380,16 +380,20 @@ class StreamSession:
             estimate_obstacle(counts, intr, T, (0.0, 0.0), self.pipeline_config, timestamp_s=0.0)
         return time.perf_counter() - t0
 
-    def run(self, duration_s: float | None = None, warm_up: bool = True) -> StreamSummary:
-        """Run until the source ends, ``duration_s`` passes, ``stop_event`` is set or Ctrl-C."""
+    def run(self, duration_s: float | None = None, warm_up: bool = True, freeze_gc: bool = False) -> StreamSummary:
+        """Run until the source ends, ``duration_s`` passes, ``stop_event`` is set or Ctrl-C.
+
+        ``freeze_gc`` moves every object alive after the warm-up out of the garbage collector's
+        generations (``gc.freeze``), so that its full collections stay short during the loop: a
+        process-wide change, which the ``stream`` command makes and a library caller may not want.
+        """
         cfg = self.config
         end = "stopped"
         if warm_up:
             # Before the source starts, so that no frame waits for (or is dropped during) the warm-up.
             peek = getattr(self.source, "peek_intrinsics", None)
             self.warm_up(peek() if peek is not None else getattr(self.source, "intrinsics", None))
-            # Objects that live for the whole session (modules, caches) leave the garbage collector's
-            # generations, so its full collections stay short during the loop.
+        if freeze_gc:
             gc.collect()
             gc.freeze()
         self.source.start()
@@ -499,7 +503,7 @@ def run(args) -> int:
         for sig in prev:
             signal.signal(sig, lambda *_: session.stop_event.set())
         try:
-            summary = session.run(args.duration_s)
+            summary = session.run(args.duration_s, freeze_gc=True)
         except SourceError as e:
             raise CommandError(str(e)) from None
         finally:
