@@ -38,10 +38,15 @@ Missing or bad inputs (what happens, by design):
   began, or one older than ``obstacle_max_age_s`` at toe-off: the swing uses the paper's
   level-walking lift-off, ``z_m = z_t + delta`` and ``x_c = 20 cm`` from the toe at toe-off, and
   :attr:`SwingController.obstacle_source` says why (``"missing"``, ``"invalid:<reason>"``,
-  ``"stale"``, ``"previous_stance"``, ``"out_of_range"``). An estimate arriving during a swing is
-  kept for the next one.
+  ``"stale"``, ``"previous_stance"``, ``"out_of_range"``). ``"out_of_range"``: z_m or x_c outside
+  the plausible range, or the estimate's toe at capture (``toe_xz_m``) not a finite (x, z) pair, so
+  that the obstacle's position x_obs = toe_x + x_c cannot be formed. :func:`estimate_source` is that
+  acceptance rule, shared with the planner baseline (:mod:`control.trials`). An estimate arriving
+  during a swing is kept for the next one.
 - A non-finite sensor value: the tick is a fault; the command holds the last knee and ankle
   position command with zero velocity and ``fault`` True; the swing resumes on the next finite tick.
+- A non-finite desired knee velocity or integrated position command (last line of defence; the
+  checks above should make it impossible): the same fault path, so NaN never reaches the knee.
 - The state machine never swallows an exception raised by a transition callback.
 """
 
@@ -50,6 +55,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from perception.leg import LegGeometry
 from perception.obstacle import DELTA_M, FALLBACK_X_C_M, ObstacleEstimate
 
@@ -57,7 +64,7 @@ from .kinematics import SwingModel
 from .regions import EMPTY, FULL, OK, mx_edge, mz_boundary, mz_level_crossing, mz_peak
 
 __all__ = ["ControllerConfig", "SensorReading", "ActuatorCommand", "StateMachine", "SwingController",
-           "STANCE", "SWING", "KNEE_MIN_RAD", "KNEE_MAX_RAD"]
+           "estimate_source", "STANCE", "SWING", "KNEE_MIN_RAD", "KNEE_MAX_RAD"]
 
 KNEE_MIN_RAD = 0.0
 KNEE_MAX_RAD = math.radians(85.0)
@@ -198,7 +205,8 @@ class ActuatorCommand:
     phase : int
         0 in stance, 1 to 3 in swing, 4 once phase three mirrors the hip.
     fault : bool
-        The tick's sensor data were not finite; the command holds the previous one.
+        The tick's sensor data (or the command computed from them) were not finite; the command
+        holds the previous one.
     """
 
     time_s: float
@@ -248,6 +256,69 @@ class StateMachine:
             self.state = STANCE
             self.last_transition_s = time_s
         return self.state
+
+
+#: Plausible obstacle estimates (metres): outside these z_m / x_c an estimate is "out_of_range".
+Z_M_RANGE_M = (-0.5, 1.5)
+X_C_RANGE_M = (-0.5, 4.0)
+
+
+def _is_finite_xz(v) -> bool:
+    """A finite (x, z) pair: a (2,) real array (or a 2-sequence of real numbers)."""
+    if isinstance(v, np.ndarray):
+        return v.shape == (2,) and v.dtype.kind in "fiu" and bool(np.isfinite(v).all())
+    if isinstance(v, (tuple, list)) and len(v) == 2:
+        return all(isinstance(e, (int, float, np.integer, np.floating)) and not isinstance(e, bool)
+                   and math.isfinite(e) for e in v)
+    return False
+
+
+def estimate_source(estimate: ObstacleEstimate | None, received_at_s: float, stance_start_s: float,
+                    time_s: float, max_age_s: float) -> str:
+    """May this estimate plan the swing starting at ``time_s``? ``"estimate"`` if so, else the fallback's reason.
+
+    The one acceptance rule of the swing controller and the planner baseline (controller clock, s).
+
+    Parameters
+    ----------
+    estimate : ObstacleEstimate or None
+    received_at_s : float
+        When the estimate arrived.
+    stance_start_s : float
+        When the current stance began (an estimate received before it was for the previous step).
+    time_s : float
+        Toe-off (the swing's planning time).
+    max_age_s : float
+        Watchdog: an estimate older than this at ``time_s`` is stale.
+
+    Returns
+    -------
+    str
+        ``"estimate"``, ``"missing"``, ``"invalid:<reason>"``, ``"previous_stance"``, ``"stale"`` or
+        ``"out_of_range"`` (z_m outside -0.5..1.5 m, x_c outside -0.5..4 m, or ``toe_xz_m`` not a
+        finite (2,) pair).
+
+    Examples
+    --------
+    >>> e = ObstacleEstimate(0.09, 0.4, 0.08, 0.4, False, True, "ok", toe_xz_m=np.zeros(2))
+    >>> estimate_source(e, 0.05, 0.0, 0.1, 1.0), estimate_source(e, 0.05, 0.0, 2.0, 1.0)
+    ('estimate', 'stale')
+    >>> e.toe_xz_m[0] = float("nan")
+    >>> estimate_source(e, 0.05, 0.0, 0.1, 1.0)
+    'out_of_range'
+    """
+    if estimate is None:
+        return "missing"
+    if not estimate.valid:
+        return f"invalid:{estimate.reason}"
+    if received_at_s < stance_start_s:
+        return "previous_stance"
+    if time_s - received_at_s > max_age_s:
+        return "stale"
+    if not (Z_M_RANGE_M[0] <= estimate.z_m <= Z_M_RANGE_M[1] and X_C_RANGE_M[0] <= estimate.x_c <= X_C_RANGE_M[1]
+            and _is_finite_xz(estimate.toe_xz_m)):
+        return "out_of_range"
+    return "estimate"
 
 
 def _min_jerk(s: float) -> float:
@@ -349,18 +420,7 @@ class SwingController:
     def _plan_from_estimate(self, time_s: float, toe_x: float, toe_z: float) -> None:
         c = self.config
         est = self._estimate
-        if est is None:
-            source = "missing"
-        elif not est.valid:
-            source = f"invalid:{est.reason}"
-        elif self._estimate_received_s < self._stance_start_s:
-            source = "previous_stance"
-        elif time_s - self._estimate_received_s > c.obstacle_max_age_s:
-            source = "stale"
-        elif not (-0.5 <= est.z_m <= 1.5 and -0.5 <= est.x_c <= 4.0):
-            source = "out_of_range"
-        else:
-            source = "estimate"
+        source = estimate_source(est, self._estimate_received_s, self._stance_start_s, time_s, c.obstacle_max_age_s)
         if source == "estimate":
             tx, tz = float(est.toe_xz_m[0]), float(est.toe_xz_m[1])
             self.z_m, self.x_c, self.toe_capture = float(est.z_m), float(est.x_c), (tx, tz)
@@ -441,6 +501,9 @@ class SwingController:
             self._g1 = g1 * self._decay1
             self._g2 *= self._decay2
         self._n += 1
+        if not math.isfinite(desired):
+            # Last line of defence: the saturation and clamp comparisons below would let NaN through.
+            return self._fault(t)
         vmax = c.knee_velocity_max_rad_s
         if desired > vmax:
             desired = vmax
@@ -453,6 +516,8 @@ class SwingController:
         elif k <= c.knee_min_rad:
             k = c.knee_min_rad
             desired = 0.0 if desired < 0 else desired
+        if not math.isfinite(k):
+            return self._fault(t)
         self._knee_cmd = k
         self._vel_cmd = desired
         a = self._ankle0 * (1.0 - _min_jerk((t - self._swing_t0) / c.ankle_return_s))

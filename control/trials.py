@@ -35,7 +35,7 @@ from perception.obstacle import DELTA_M, FALLBACK_X_C_M, ObstacleEstimate
 from perception.scene import Box, Scene
 
 from .controller import (KNEE_MAX_RAD, KNEE_MIN_RAD, STANCE, SWING, ActuatorCommand, ControllerConfig,
-                         SensorReading, StateMachine, SwingController, _min_jerk)
+                         SensorReading, StateMachine, SwingController, _min_jerk, estimate_source)
 from .kinematics import SwingModel, foot_points
 from .regions import OK, mz_boundary
 from .user import _I_HC, _I_TO, _KNEE, KneeActuator, SimulatedUser, UserParams, sample_params
@@ -217,9 +217,9 @@ class PlannerController(_TimedSwing):
     def _plan(self, s):
         c = self.config
         est = self._estimate
-        usable = (est is not None and est.valid and self._received >= self._stance_start
-                  and s.time_s - self._received <= c.obstacle_max_age_s)
-        self.obstacle_source = "estimate" if usable else "fallback"
+        # The cooperative controller's acceptance rule (its reasons as obstacle_source).
+        self.obstacle_source = estimate_source(est, self._received, self._stance_start, s.time_s, c.obstacle_max_age_s)
+        usable = self.obstacle_source == "estimate"
         if usable:
             z_m, x_obs = float(est.z_m), float(est.toe_xz_m[0]) + float(est.x_c)
         else:

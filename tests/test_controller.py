@@ -104,6 +104,81 @@ def test_commands_always_finite_and_within_limits(rows, zm, xc):
         prev = cmd
 
 
+def corrupt_toe(est, toe):
+    """The estimate with ``toe_xz_m`` replaced after construction (whatever the constructor checks)."""
+    object.__setattr__(est, "toe_xz_m", toe)
+    return est
+
+
+BAD_TOES = [np.array([np.nan, 0.0]), np.array([0.0, np.inf]), np.array([-np.inf, np.nan]), np.zeros(3),
+            np.zeros((1, 2)), np.array(0.0), np.array(["a", "b"]), (0.1, float("nan")), None]
+
+
+@pytest.mark.parametrize("toe", BAD_TOES, ids=[repr(t) for t in BAD_TOES])
+def test_non_finite_or_misshapen_toe_is_out_of_range(toe):
+    cfg = ControllerConfig()
+    c = SwingController(cfg)
+    cmd = start_swing(c, est=corrupt_toe(estimate(z_m=0.17, x_c=0.4), toe))
+    assert c.obstacle_source == "out_of_range"
+    # The level-walking lift-off from the toe at toe-off: every planned quantity is finite.
+    assert c.x_c == pytest.approx(0.20) and c.z_m == pytest.approx(c.toe_capture[1] + 0.01)
+    assert all(math.isfinite(v) for v in (c.z_m, c.x_c, c.x_obs, *c.toe_capture))
+    cmds = [cmd] + [c.step(reading(0.1 + 0.001 * i, th=-0.13 + 0.002 * i, tk=0.83 + 0.001 * i)) for i in range(1, 300)]
+    for k in cmds:
+        assert math.isfinite(k.knee_position_rad) and math.isfinite(k.knee_velocity_rad_s)
+        assert 0.0 <= k.knee_position_rad <= KNEE_MAX_RAD and not k.fault
+
+
+def test_a_valid_toe_given_as_a_tuple_is_used():
+    c = SwingController()
+    start_swing(c, est=corrupt_toe(estimate(z_m=0.09, x_c=0.3), (0.05, 0.0)))
+    assert c.obstacle_source == "estimate" and c.x_obs == pytest.approx(0.35)
+
+
+def test_non_finite_command_takes_the_fault_path():
+    # Last line of defence: a plan that went non-finite (what a NaN toe used to make of x_obs)
+    # must not reach the knee; the command holds the last finite one.
+    c = SwingController()
+    start_swing(c)
+    good = c.step(reading(0.101))
+    assert not good.fault
+    c.x_obs = float("nan")
+    for i in range(2, 50):
+        bad = c.step(reading(0.1 + 0.001 * i))
+        assert bad.fault and bad.mode == SWING and bad.knee_velocity_rad_s == 0.0
+        assert bad.knee_position_rad == good.knee_position_rad and math.isfinite(bad.ankle_position_rad)
+    assert c.fault_count == 48
+
+
+any_float = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.tuples(any_float, any_float),
+       st.lists(st.tuples(st.floats(-1.2, 1.2), st.floats(-8, 8), st.floats(-1, 2), st.floats(0.5, 1.1),
+                          st.floats(-0.1, 2.0), st.floats(-20, 20), st.floats(-0.6, 0.6),
+                          st.sampled_from([0.0, 10.0, 600.0])), min_size=5, max_size=60),
+       st.floats(0.0, 0.5), st.floats(-0.5, 2.0))
+def test_commands_finite_and_within_limits_whatever_the_toe(toe, rows, zm, xc):
+    cfg = ControllerConfig()
+    c = SwingController(cfg)
+    c.step(reading(0.0, grf=600.0))
+    c.set_obstacle(corrupt_toe(estimate(z_m=zm, x_c=xc), np.array(toe, float)), 0.0)
+    t = 0.0
+    swung = False
+    for th, thd, xh, zh, tk, tkd, ta, grf in rows:
+        t += 0.001
+        cmd = c.step(SensorReading(t, th, thd, xh, zh, tk, tkd, ta, grf))
+        for v in (cmd.knee_position_rad, cmd.knee_velocity_rad_s, cmd.ankle_position_rad, cmd.time_s):
+            assert math.isfinite(v)
+        assert 0.0 <= cmd.knee_position_rad <= KNEE_MAX_RAD
+        assert abs(cmd.knee_velocity_rad_s) <= cfg.knee_velocity_max_rad_s
+        if cmd.mode == SWING and not swung:
+            swung = True
+            assert c.obstacle_source == ("estimate" if all(map(math.isfinite, toe)) else "out_of_range")
+        assert all(math.isfinite(v) for v in (c.z_m, c.x_c, c.x_obs))
+
+
 def test_phase_one_flexes_with_the_hip_and_blends_from_measured_velocity():
     c = SwingController()
     cmd = start_swing(c, est=estimate(z_m=0.17, x_c=0.4))

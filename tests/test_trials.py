@@ -55,6 +55,38 @@ def test_custom_controller_object_and_ticks():
     assert all(math.isfinite(t.knee_position_rad) for t in ticks) and len(ticks) > 500
 
 
+def _toe_off_source(ctl, est, received_at_s):
+    from control.controller import SensorReading
+    ctl.step(SensorReading(0.0, -0.13, 2.0, 0.42, 0.88, 0.83, 3.0, -0.35, 600.0))
+    if est is not None:
+        ctl.set_obstacle(est, received_at_s)
+    cmd = ctl.step(SensorReading(0.1, -0.128, 2.0, 0.4207, 0.88, 0.833, 3.0, -0.35, 0.0))
+    assert cmd.mode == "swing" and math.isfinite(cmd.knee_position_rad)
+    return ctl.obstacle_source
+
+
+def _est(z_m=0.09, x_c=0.4, toe=(0.0, 0.0), valid=True):
+    from perception.obstacle import ObstacleEstimate
+    if not valid:
+        return ObstacleEstimate.invalid("no_points_in_strip")
+    e = ObstacleEstimate(z_m=z_m, x_c=x_c, z_m_raw=z_m - 0.01, x_c_raw=x_c, fallback=False, valid=True, reason="ok")
+    object.__setattr__(e, "toe_xz_m", np.asarray(toe, float))  # whatever the constructor checks
+    return e
+
+
+@pytest.mark.parametrize("est,received_at_s,source", [
+    (None, 0.05, "missing"), (_est(valid=False), 0.05, "invalid:no_points_in_strip"),
+    (_est(), -5.0, "stale"), (_est(z_m=3.0), 0.05, "out_of_range"), (_est(toe=(np.nan, 0.0)), 0.05, "out_of_range"),
+    (_est(toe=(0.0, np.inf)), 0.05, "out_of_range"), (_est(), 0.05, "estimate")])
+def test_planner_accepts_estimates_as_the_controller_does(est, received_at_s, source):
+    from control.trials import PlannerController
+    planner, coop = PlannerController(), SwingController()
+    assert _toe_off_source(planner, est, received_at_s) == source == _toe_off_source(coop, est, received_at_s)
+    if source != "estimate":
+        assert planner.z_m == pytest.approx(0.01)  # the planner's level-walking plan
+    assert np.all(np.isfinite(planner._plan_k))
+
+
 def test_ground_truth_estimate():
     e = ground_truth_estimate(TrialSpec("over", 0.16, 0.5, 0))
     assert e.valid and e.z_m == pytest.approx(0.17) and e.x_c == pytest.approx(0.5)
