@@ -47,6 +47,8 @@ Missing or bad inputs (what happens, by design):
   position command with zero velocity and ``fault`` True; the swing resumes on the next finite tick.
 - A non-finite desired knee velocity or integrated position command (last line of defence; the
   checks above should make it impossible): the same fault path, so NaN never reaches the knee.
+- A bounce of the load cell around T at toe-off: stance starts again only above
+  ``T + grf_hysteresis_n``, so the swing (and its plan) goes on; toe-off is still the first force below T.
 - The state machine never swallows an exception raised by a transition callback.
 """
 
@@ -89,7 +91,13 @@ class ControllerConfig:
     alpha_1, alpha_2 : float
         Blending decay per tick, ``gamma_i = exp(-alpha_i n)``.
     grf_threshold_n : float
-        Stance/swing threshold T on the prosthesis ground reaction force.
+        Stance/swing threshold T on the prosthesis ground reaction force: swing starts when the
+        force falls below T (toe-off).
+    grf_hysteresis_n : float
+        Stance starts again only when the force rises above ``T + grf_hysteresis_n``, so a bounce of
+        the load cell around T at toe-off (600, 40, 55, 40 N with T = 50 N) does not end the swing
+        and re-plan it (which would label the estimate "previous_stance" and lift off for level
+        ground). 20 N: the band width perception's capture trigger uses (``CaptureConfig``).
     knee_min_rad, knee_max_rad : float
         Knee range (hardware 0 to 85 deg).
     knee_velocity_max_rad_s : float
@@ -118,6 +126,7 @@ class ControllerConfig:
     alpha_1: float = 0.02
     alpha_2: float = 0.01
     grf_threshold_n: float = 50.0
+    grf_hysteresis_n: float = 20.0
     knee_min_rad: float = KNEE_MIN_RAD
     knee_max_rad: float = KNEE_MAX_RAD
     knee_velocity_max_rad_s: float = 10.0
@@ -152,6 +161,9 @@ class ControllerConfig:
                              f"{self.knee_min_rad}, {self.knee_max_rad}")
         if self.grf_threshold_n <= 0:
             raise ValueError(f"ControllerConfig.grf_threshold_n: expected > 0 N, got {self.grf_threshold_n}")
+        if not 0.0 <= self.grf_hysteresis_n < 2.0 * self.grf_threshold_n:
+            raise ValueError(f"ControllerConfig.grf_hysteresis_n: expected 0 <= h < 2 * grf_threshold_n "
+                             f"({2.0 * self.grf_threshold_n} N), got {self.grf_hysteresis_n}")
         if not -0.5 < self.theta_0_rad < 0.8:
             raise ValueError(f"ControllerConfig.theta_0_rad: expected -0.5 to 0.8 rad, got {self.theta_0_rad}")
 
@@ -219,25 +231,31 @@ class ActuatorCommand:
 
 
 class StateMachine:
-    """Stance/swing on the prosthesis ground reaction force crossing the threshold T.
+    """Stance/swing on the prosthesis ground reaction force, with hysteresis.
 
+    Swing starts when the force falls below the threshold T (``threshold_n``); stance starts again
+    only when it rises above ``T + hysteresis_n`` (a bounce around T at toe-off stays swing).
     ``update(grf_n, time_s)`` returns the new state; transitions call ``on_swing`` / ``on_stance``
     (``callback(time_s)``) and never catch their exceptions: a failing transition propagates and
     the state stays what it was.
 
     Examples
     --------
-    >>> sm = StateMachine(50.0)
-    >>> sm.update(600.0, 0.0), sm.update(10.0, 0.001), sm.update(80.0, 0.5)
-    ('stance', 'swing', 'stance')
+    >>> sm = StateMachine(50.0, hysteresis_n=20.0)
+    >>> [sm.update(f, 0.001 * i) for i, f in enumerate((600.0, 40.0, 55.0, 40.0, 80.0))]
+    ['stance', 'swing', 'swing', 'swing', 'stance']
     """
 
-    def __init__(self, threshold_n: float, on_swing=None, on_stance=None, initial: str = STANCE):
+    def __init__(self, threshold_n: float, on_swing=None, on_stance=None, initial: str = STANCE,
+                 hysteresis_n: float = ControllerConfig.grf_hysteresis_n):
         if not (isinstance(threshold_n, (int, float)) and math.isfinite(threshold_n) and threshold_n > 0):
             raise ValueError(f"threshold_n: expected a finite force > 0 N, got {threshold_n!r}")
+        if not (isinstance(hysteresis_n, (int, float)) and math.isfinite(hysteresis_n) and hysteresis_n >= 0):
+            raise ValueError(f"hysteresis_n: expected a finite force >= 0 N, got {hysteresis_n!r}")
         if initial not in (STANCE, SWING):
             raise ValueError(f"initial: expected 'stance' or 'swing', got {initial!r}")
         self.threshold_n = float(threshold_n)
+        self.hysteresis_n = float(hysteresis_n)
         self.state = initial
         self.on_swing = on_swing
         self.on_stance = on_stance
@@ -250,7 +268,7 @@ class StateMachine:
                     self.on_swing(time_s)
                 self.state = SWING
                 self.last_transition_s = time_s
-        elif grf_n > self.threshold_n:
+        elif grf_n > self.threshold_n + self.hysteresis_n:
             if self.on_stance is not None:
                 self.on_stance(time_s)
             self.state = STANCE
@@ -360,7 +378,8 @@ class SwingController:
         self.geometry = geometry
         self._h_a = geometry.ankle_height_m
         self._l_t = geometry.toe_length_m
-        self.state_machine = StateMachine(config.grf_threshold_n, on_swing=self._on_swing, on_stance=self._on_stance)
+        self.state_machine = StateMachine(config.grf_threshold_n, on_swing=self._on_swing, on_stance=self._on_stance,
+                                          hysteresis_n=config.grf_hysteresis_n)
         self._estimate = None
         self._estimate_received_s = -math.inf
         self._stance_start_s = -math.inf

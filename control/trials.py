@@ -129,7 +129,8 @@ class _TimedSwing:
         self.config = config
         self.geometry = geometry
         self.model = SwingModel.from_geometry(geometry)
-        self.state_machine = StateMachine(config.grf_threshold_n, on_swing=self._on_swing, on_stance=self._on_stance)
+        self.state_machine = StateMachine(config.grf_threshold_n, on_swing=self._on_swing, on_stance=self._on_stance,
+                                          hysteresis_n=config.grf_hysteresis_n)
         self._estimate = None
         self._received = -math.inf
         self._stance_start = -math.inf

@@ -219,8 +219,13 @@ def test_state_machine_transitions_and_never_swallows():
     assert sm.update(600.0, 0.0) == STANCE
     assert sm.update(40.0, 0.1) == SWING
     assert sm.update(45.0, 0.2) == SWING
-    assert sm.update(60.0, 0.3) == STANCE
-    assert events == [("swing", 0.1), ("stance", 0.3)]
+    assert sm.update(60.0, 0.3) == SWING   # within the 20 N band above T: still swing
+    assert sm.update(75.0, 0.4) == STANCE
+    assert events == [("swing", 0.1), ("stance", 0.4)]
+    sm0 = StateMachine(50.0, hysteresis_n=0.0)
+    assert [sm0.update(f, 0.0) for f in (600.0, 40.0, 55.0)] == [STANCE, SWING, STANCE]
+    with pytest.raises(ValueError, match="hysteresis_n: expected a finite force >= 0 N"):
+        StateMachine(50.0, hysteresis_n=-1.0)
 
     def boom(t):
         raise RuntimeError("transition failed")
@@ -228,6 +233,40 @@ def test_state_machine_transitions_and_never_swallows():
     with pytest.raises(RuntimeError, match="transition failed"):
         sm2.update(0.0, 0.0)
     assert sm2.state == STANCE
+
+
+def bounce_at_toe_off(c, grfs):
+    """Stance, the estimate, then the load-cell ticks ``grfs`` from t = 0.1 s (1 ms apart)."""
+    c.step(reading(0.0, grf=600.0))
+    c.set_obstacle(estimate(z_m=0.17, x_c=0.4), 0.05)
+    return [c.step(reading(0.1 + 0.001 * i, grf=f)) for i, f in enumerate(grfs)]
+
+
+def test_grf_bounce_at_toe_off_keeps_the_swing_and_its_estimate():
+    c = SwingController()
+    cmds = bounce_at_toe_off(c, (40.0, 55.0, 40.0, 65.0, 30.0))
+    assert [k.mode for k in cmds] == [SWING] * 5
+    assert c.obstacle_source == "estimate" and c.z_m == pytest.approx(0.17)
+    assert c.state_machine.last_transition_s == pytest.approx(0.1)  # toe-off at the first force below T
+    assert "contact" not in c.phase_times_s
+
+
+def test_grf_bounce_without_hysteresis_loses_the_estimate():
+    # What the band prevents: with none, the bounce is a "heel strike" and the re-plan drops the estimate.
+    c = SwingController(ControllerConfig(grf_hysteresis_n=0.0))
+    cmds = bounce_at_toe_off(c, (40.0, 55.0, 40.0))
+    assert [k.mode for k in cmds] == [SWING, STANCE, SWING]
+    assert c.obstacle_source == "previous_stance" and c.z_m == pytest.approx(c.toe_capture[1] + 0.01)
+
+
+def test_heel_strike_enters_stance():
+    c = SwingController()
+    cmds = bounce_at_toe_off(c, [0.0] * 300 + [60.0, 71.0, 300.0, 600.0])
+    assert cmds[0].mode == SWING and cmds[299].mode == SWING and cmds[300].mode == SWING
+    assert cmds[301].mode == STANCE and cmds[301].phase == 0  # above T + 20 N: contact
+    assert c.phase_times_s["contact"] == pytest.approx(0.301)
+    # The next step's toe-off: the estimate was for the previous stance.
+    assert c.step(reading(0.5, grf=10.0)).mode == SWING and c.obstacle_source == "previous_stance"
 
 
 def test_controller_transition_errors_propagate():
@@ -239,7 +278,9 @@ def test_controller_transition_errors_propagate():
 
 
 @pytest.mark.parametrize("kw,msg", [({"dt_s": 0.0}, "dt_s"), ({"knee_max_rad": 2.0}, "knee_max_rad"),
-                                    ({"k_max": float("nan")}, "k_max"), ({"grf_threshold_n": -1.0}, "grf_threshold_n")])
+                                    ({"k_max": float("nan")}, "k_max"), ({"grf_threshold_n": -1.0}, "grf_threshold_n"),
+                                    ({"grf_hysteresis_n": -5.0}, "grf_hysteresis_n: expected 0 <= h"),
+                                    ({"grf_hysteresis_n": 100.0}, "grf_hysteresis_n: expected 0 <= h < 2")])
 def test_config_validation(kw, msg):
     with pytest.raises(ValueError, match=msg):
         ControllerConfig(**kw)
