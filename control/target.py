@@ -13,11 +13,14 @@ The world: step ``k`` of the session is a trial whose toe stands at ``x = k * 5 
 the course (the boxes in the world frame) for ``stepsight stream --synthetic FILE`` to render.
 
 Which estimate the controller gets: a message is used once, when its frame timestamp is new (a
-re-sent heartbeat copy is not news), and never when it has the no-data flag; a stale or invalid
-message is passed on as invalid (the controller then lifts off for level walking, as it does with
-no estimate). The toe position at the frame's capture, which the message does not carry, is the
+re-sent heartbeat copy is not news), and never when it has the no-data flag; a message with the
+stale flag, or without the valid bit, is passed on as invalid (reason ``"stale_frame"`` or the
+link's), never as valid (the controller then lifts off for level walking, as it does with no
+estimate). The toe position at the frame's capture, which the message does not carry, is the
 target's own toe position at that time (the controller knows where its foot stood). The link's
-watchdog (``--stale-ms``) counts the ticks at toe-off without fresh perception.
+watchdog (``--stale-ms``): while no message has been accepted for that long, the controller's
+estimate is cleared at every tick, so a toe-off then treats it as missing (level-walking lift-off,
+``obstacle_source`` ``"missing"``), never as fresh; such toe-offs are counted.
 
 Each trial simulates the last 0.3 s of stance; the target first holds the trial's first pose for
 ``--preroll-ms`` (leg states at 1 kHz), standing for the earlier part of a real stance, so that
@@ -57,7 +60,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="session seed (default %(default)s)")
     p.add_argument("--course", metavar="FILE", help="write the session's course (world boxes) for `stream --synthetic`")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate (default %(default)s)")
-    p.add_argument("--stale-ms", type=float, default=300.0, help="link watchdog: perception older than this is stale")
+    p.add_argument("--stale-ms", type=float, default=300.0,
+                   help="link watchdog: no obstacle message for this long and the controller's estimate is treated "
+                        "as missing (default %(default)s)")
     p.add_argument("--preroll-ms", type=float, default=200.0,
                    help="hold each trial's first (late-stance) pose this long first: the trials simulate only the "
                         "last 0.3 s of stance, perception's capture trigger wants 0.15 s of stance (default %(default)s)")
@@ -79,13 +84,18 @@ class TargetLink:
     endpoint : perception.link.UdpEndpoint
         Bound to the listen address, with the peer (perception's listen address) set.
     stale_after_s : float
-        Watchdog of the obstacle receiver.
+        Watchdog of the obstacle receiver (:meth:`is_stale`).
+    history_s : float
+        How long the toe's positions are remembered (to place estimates at their frame's capture).
+    clock : callable
+        The watchdog's clock, seconds (monotonic).
     """
 
-    def __init__(self, endpoint, stale_after_s: float = 0.3, history_s: float = 3.0):
+    def __init__(self, endpoint, stale_after_s: float = 0.3, history_s: float = 3.0, clock=time.monotonic):
         from perception.link import Receiver
 
         self.endpoint = endpoint
+        self.clock = clock
         self.receiver = Receiver("obstacle", stale_after_s=stale_after_s)
         self.seq = 0
         self.sent = 0
@@ -119,15 +129,22 @@ class TargetLink:
         i = bisect.bisect_right(self._hist_t, t_s + 1e-6) - 1
         return self._hist_toe[max(i, 0)]
 
+    def is_stale(self) -> bool:
+        """The link's watchdog: no obstacle message accepted within ``stale_after_s`` (or none yet)."""
+        return self.receiver.is_stale(self.clock())
+
     def poll(self, not_before_s: float = -math.inf) -> list:
         """New estimates since the last poll, as ``ObstacleEstimate`` with the toe at capture.
 
         Messages whose frame was captured before ``not_before_s`` (controller clock) are ignored:
-        they belong to an earlier step.
+        they belong to an earlier step. No-data messages are never passed on; stale-flagged ones
+        (and any without the valid bit) only as invalid.
         """
+        from perception.obstacle import ObstacleEstimate
+
         out = []
         for d in self.endpoint.drain():
-            m = self.receiver.feed(d)
+            m = self.receiver.feed(d, now_s=self.clock())
             if m is None or m is not self.receiver.latest:
                 continue
             if m.no_data:
@@ -144,19 +161,31 @@ class TargetLink:
             if toe is None:
                 continue
             e = m.to_estimate()
-            out.append(replace(e, toe_xz_m=np.array(toe), mode="link"))
+            if m.stale or not (m.valid and e.valid):
+                # Decided here from the flags, not left to the message's own conversion.
+                e = ObstacleEstimate.invalid("stale_frame" if m.stale else e.reason, toe_xz_m=toe,
+                                             timestamp_s=e.timestamp_s, mode="link")
+            else:
+                e = replace(e, toe_xz_m=np.array(toe, dtype=np.float64), mode="link")
+            out.append(e)
             self.used += 1
         return out
 
 
 class LinkController:
-    """What :func:`control.trials.run_trial` drives: the swing controller fed by the link at each tick."""
+    """What :func:`control.trials.run_trial` drives: the swing controller fed by the link at each tick.
+
+    While the link's watchdog fires (:meth:`TargetLink.is_stale`) the controller's estimate is
+    cleared every tick: a toe-off then treats it as missing, never as fresh.
+    """
 
     def __init__(self, inner, link: TargetLink, step_start_s: float):
         self.inner = inner
         self.link = link
         self.step_start_s = step_start_s  # session clock: frames captured before belong to earlier steps
         self.received = []
+        self.watchdog_clears = 0  # times the watchdog started firing (each clears the estimate)
+        self._link_stale = False
 
     def set_obstacle(self, estimate, received_at_s):
         self.inner.set_obstacle(estimate, received_at_s)
@@ -166,6 +195,11 @@ class LinkController:
             # The controller runs on trial time; frames and the link on the session clock.
             self.inner.set_obstacle(est, sensors.time_s)
             self.received.append((sensors.time_s, est))
+        stale = self.link.is_stale()
+        if stale:
+            self.watchdog_clears += int(not self._link_stale)
+            self.inner.set_obstacle(None, sensors.time_s)
+        self._link_stale = stale
         return self.inner.step(sensors)
 
     def __getattr__(self, name):
@@ -401,7 +435,7 @@ class TargetSession:
                     if cmd.mode == "swing" and not ctx["toe_off_checked"]:
                         ctx["toe_off_checked"] = True
                         ctx["toe_off_t"] = sensors.time_s
-                        if link.receiver.is_stale():
+                        if link.is_stale():
                             s.toe_off_stale += 1
                     clock.wait_next()
                     if self.stop_event.is_set():
@@ -414,7 +448,7 @@ class TargetSession:
                 s.estimates_used += len(ctl.received)
                 t_off = ctx.get("toe_off_t")
                 before = [t for t, _ in ctl.received if t_off is None or t <= t_off]
-                s.per_step.append({"estimates_before_toe_off": len(before), "estimates_after_toe_off": len(ctl.received) - len(before),
+                s.per_step.append({"watchdog_clears": ctl.watchdog_clears, "estimates_before_toe_off": len(before), "estimates_after_toe_off": len(ctl.received) - len(before),
                                    "last_estimate_lead_ms": (t_off - before[-1]) * 1e3 if before and t_off is not None else None,
                                    "first_estimate_s": ctl.received[0][0] if ctl.received else None, "toe_off_s": t_off,
                                    "last_estimate": None if not before else {

@@ -65,6 +65,66 @@ def test_link_uses_each_frame_once_with_the_toe_at_capture():
     perc_ep.close()
 
 
+class FakeClock:
+    def __init__(self, t=100.0):
+        self.t = t
+
+    def __call__(self):
+        return self.t
+
+
+def _sensors(t, grf):
+    from control.controller import SensorReading
+    return SensorReading(t, -0.13, 2.0, 0.42, 0.88, 0.83, 3.0, -0.35, grf)
+
+
+@pytest.mark.parametrize("silence_s,source,clears", [(0.2, "estimate", 0), (0.4, "missing", 1)])
+def test_watchdog_stale_link_means_no_estimate_at_toe_off(silence_s, source, clears):
+    """A valid estimate, then the link goes quiet: past --stale-ms the controller must not use it."""
+    from control.controller import SwingController
+    from control.target import LinkController
+
+    clock = FakeClock()
+    ctl_ep, perc_ep = _pair()
+    link = TargetLink(ctl_ep, stale_after_s=0.3, clock=clock)
+    link.remember_toe(1.0, (0.0, 0.0))
+    ctl = LinkController(SwingController(), link, step_start_s=0.0)
+    assert link.is_stale()  # nothing received yet
+    ctl.step(_sensors(0.0, 600.0))
+    perc_ep.send(_msg(1, 1_010_000, z=0.17))
+    _wait(ctl_ep)
+    ctl.step(_sensors(0.001, 600.0))
+    assert len(ctl.received) == 1 and ctl.received[0][1].valid and not link.is_stale()
+    assert ctl.watchdog_clears == 1  # the first tick, before any message
+    clock.t += silence_s
+    ctl.step(_sensors(0.1, 600.0))
+    cmd = ctl.step(_sensors(0.101, 0.0))   # toe-off
+    assert cmd.mode == "swing" and ctl.obstacle_source == source and ctl.watchdog_clears == 1 + clears
+    assert ctl.z_m == pytest.approx(0.17 if source == "estimate" else 0.01 + ctl.toe_capture[1], abs=1e-6)
+    ctl_ep.close()
+    perc_ep.close()
+
+
+def test_stale_flagged_frame_is_never_valid_at_toe_off():
+    from control.controller import SwingController
+    from control.target import LinkController
+
+    ctl_ep, perc_ep = _pair()
+    link = TargetLink(ctl_ep, stale_after_s=5.0)
+    link.remember_toe(1.0, (0.0, 0.0))
+    ctl = LinkController(SwingController(), link, step_start_s=0.0)
+    ctl.step(_sensors(0.0, 600.0))
+    perc_ep.send(_msg(1, 1_010_000, FLAG_STALE, z=0.17))
+    _wait(ctl_ep)
+    ctl.step(_sensors(0.001, 600.0))
+    (_, e), = ctl.received
+    assert not e.valid and e.reason == "stale_frame" and e.mode == "link"
+    ctl.step(_sensors(0.1, 0.0))
+    assert ctl.obstacle_source == "invalid:stale_frame" and ctl.z_m == pytest.approx(ctl.toe_capture[1] + 0.01)
+    ctl_ep.close()
+    perc_ep.close()
+
+
 def test_toe_lookup_outside_the_history():
     ep = UdpEndpoint(("127.0.0.1", 0))
     link = TargetLink(ep, history_s=1.0)
