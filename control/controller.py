@@ -43,6 +43,9 @@ Missing or bad inputs (what happens, by design):
   that the obstacle's position x_obs = toe_x + x_c cannot be formed. :func:`estimate_source` is that
   acceptance rule, shared with the planner baseline (:mod:`control.trials`). An estimate arriving
   during a swing is kept for the next one.
+- An invalid (or out-of-range) estimate arriving later in the same stance as a valid one (the
+  last frames before toe-off, where the tilting camera loses the obstacle): ignored, the valid one
+  is kept (:meth:`SwingController.set_obstacle`).
 - A non-finite sensor value: the tick is a fault; the command holds the last knee and ankle
   position command with zero velocity and ``fault`` True; the swing resumes on the next finite tick.
 - A non-finite desired knee velocity or integrated position command (last line of defence; the
@@ -333,10 +336,19 @@ def estimate_source(estimate: ObstacleEstimate | None, received_at_s: float, sta
         return "previous_stance"
     if time_s - received_at_s > max_age_s:
         return "stale"
-    if not (Z_M_RANGE_M[0] <= estimate.z_m <= Z_M_RANGE_M[1] and X_C_RANGE_M[0] <= estimate.x_c <= X_C_RANGE_M[1]
-            and _is_finite_xz(estimate.toe_xz_m)):
+    if not _in_range(estimate):
         return "out_of_range"
     return "estimate"
+
+
+def _in_range(estimate: ObstacleEstimate) -> bool:
+    return (Z_M_RANGE_M[0] <= estimate.z_m <= Z_M_RANGE_M[1] and X_C_RANGE_M[0] <= estimate.x_c <= X_C_RANGE_M[1]
+            and _is_finite_xz(estimate.toe_xz_m))
+
+
+def _usable(estimate: ObstacleEstimate | None) -> bool:
+    """Valid and in range with a finite toe: what toe-off accepts, timing aside."""
+    return estimate is not None and estimate.valid and _in_range(estimate)
 
 
 def _min_jerk(s: float) -> float:
@@ -415,6 +427,7 @@ class SwingController:
         self._decay1 = math.exp(-c.alpha_1)
         self._decay2 = math.exp(-c.alpha_2)
         self.fault_count = 0
+        self.ignored_estimates = 0
 
     # ------------------------------------------------------------------ perception input
     @property
@@ -427,12 +440,22 @@ class SwingController:
 
         The estimate is used at the next toe-off if it is valid, arrived during the current stance
         and is at most ``obstacle_max_age_s`` old then; otherwise that swing uses the level-walking
-        fallback (module docstring). ``None`` clears it.
+        fallback (module docstring). ``None`` clears it (the link's watchdog does).
+
+        Within one stance an unusable estimate (``valid`` False, or out of range: see
+        :func:`estimate_source`) does not replace a usable one received in the same stance: the last
+        frames before toe-off lose the obstacle as the camera tilts, and must not erase a good
+        estimate. A newer usable one replaces it; during a swing every estimate replaces the held one
+        (that one was for the step just taken). Ignored estimates are counted in ``ignored_estimates``.
         """
         if estimate is not None and not isinstance(estimate, ObstacleEstimate):
             raise ValueError(f"estimate: expected an ObstacleEstimate or None, got {type(estimate).__name__}")
         if not (isinstance(received_at_s, (int, float)) and math.isfinite(received_at_s)):
             raise ValueError(f"received_at_s: expected a finite controller time in s, got {received_at_s!r}")
+        if (estimate is not None and self.state_machine.state == STANCE and not _usable(estimate)
+                and self._estimate_received_s >= self._stance_start_s and _usable(self._estimate)):
+            self.ignored_estimates += 1
+            return
         self._estimate = estimate
         self._estimate_received_s = float(received_at_s)
 

@@ -253,6 +253,11 @@ class TickClock:
 
 
 # --------------------------------------------------------------------------------------- the session
+def _brief(e) -> dict | None:
+    """An estimate's link-carried values for the per-step summary (metres, seconds)."""
+    return None if e is None else {"z_m": e.z_m, "x_c": e.x_c, "valid": e.valid, "frame_timestamp_s": e.timestamp_s}
+
+
 @dataclass
 class TargetSummary:
     results: list = field(default_factory=list)
@@ -447,14 +452,16 @@ class TargetSession:
                 s.origins_m.append(x0)
                 s.estimates_used += len(ctl.received)
                 t_off = ctx.get("toe_off_t")
-                before = [t for t, _ in ctl.received if t_off is None or t <= t_off]
-                s.per_step.append({"watchdog_clears": ctl.watchdog_clears, "estimates_before_toe_off": len(before), "estimates_after_toe_off": len(ctl.received) - len(before),
-                                   "last_estimate_lead_ms": (t_off - before[-1]) * 1e3 if before and t_off is not None else None,
-                                   "first_estimate_s": ctl.received[0][0] if ctl.received else None, "toe_off_s": t_off,
-                                   "last_estimate": None if not before else {
-                                       "z_m": ctl.received[len(before) - 1][1].z_m, "x_c": ctl.received[len(before) - 1][1].x_c,
-                                       "valid": ctl.received[len(before) - 1][1].valid,
-                                       "frame_timestamp_s": ctl.received[len(before) - 1][1].timestamp_s}})
+                before = [(t, e) for t, e in ctl.received if t_off is None or t <= t_off]
+
+                s.per_step.append({
+                    "watchdog_clears": ctl.watchdog_clears, "estimates_before_toe_off": len(before),
+                    "estimates_after_toe_off": len(ctl.received) - len(before),
+                    "last_estimate_lead_ms": (t_off - before[-1][0]) * 1e3 if before and t_off is not None else None,
+                    "first_estimate_s": ctl.received[0][0] if ctl.received else None, "toe_off_s": t_off,
+                    "last_estimate": _brief(before[-1][1] if before else None),
+                    # What the controller keeps: a later invalid estimate does not replace a valid one.
+                    "last_valid_estimate": _brief(next((e for _, e in reversed(before) if e.valid), None))})
                 s.steps_with_estimate += int(r.obstacle_source == "estimate")
                 if self.out is not None:
                     self.out.write(f"step {k:3d} {spec.task:5s} h {spec.height_m * 100:4.1f} cm d {spec.distance_m * 100:5.1f} cm: "

@@ -65,6 +65,48 @@ def test_fallback_is_level_walking_lift_off(case, source):
     assert c.x_obs == pytest.approx(c.toe_capture[0] + 0.20)
 
 
+def test_later_invalid_estimate_in_the_same_stance_keeps_the_valid_one():
+    # The last frames before toe-off lose the obstacle as the camera tilts: they must not erase it.
+    c = SwingController()
+    c.step(reading(0.0, grf=600.0))
+    c.set_obstacle(estimate(z_m=0.17, x_c=0.4), 0.05)
+    c.set_obstacle(estimate(valid=False), 0.08)
+    c.set_obstacle(corrupt_toe(estimate(z_m=0.05), np.array([np.nan, 0.0])), 0.09)  # out of range: also ignored
+    c.step(reading(0.1, grf=0.0))
+    assert c.obstacle_source == "estimate" and c.z_m == pytest.approx(0.17) and c.ignored_estimates == 2
+
+
+def test_newer_valid_estimate_replaces_and_none_clears():
+    c = SwingController()
+    c.step(reading(0.0, grf=600.0))
+    c.set_obstacle(estimate(z_m=0.17, x_c=0.4), 0.05)
+    c.set_obstacle(estimate(z_m=0.05, x_c=0.3), 0.08)
+    c.step(reading(0.1, grf=0.0))
+    assert c.obstacle_source == "estimate" and c.z_m == pytest.approx(0.05) and c.ignored_estimates == 0
+    c2 = SwingController()
+    c2.step(reading(0.0, grf=600.0))
+    c2.set_obstacle(estimate(), 0.05)
+    c2.set_obstacle(None, 0.08)
+    c2.step(reading(0.1, grf=0.0))
+    assert c2.obstacle_source == "missing"
+
+
+def test_invalid_estimate_replaces_one_from_another_stance_or_during_swing():
+    c = SwingController()
+    c.step(reading(0.0, grf=600.0))
+    c.step(reading(0.1, grf=0.0))                      # toe-off
+    c.set_obstacle(estimate(z_m=0.17), 0.2)            # during the swing: kept for the next step
+    c.set_obstacle(estimate(valid=False), 0.3)         # also during the swing: replaces it
+    c.step(reading(0.5, grf=600.0))                    # heel strike
+    c.step(reading(0.9, grf=0.0))
+    assert c.obstacle_source == "invalid:all_zero_depth" and c.ignored_estimates == 0
+    c.step(reading(1.4, grf=600.0))                    # next stance
+    c.set_obstacle(estimate(z_m=0.17), 1.3)            # received before this stance began
+    c.set_obstacle(estimate(valid=False), 1.5)         # this stance's estimate replaces it
+    c.step(reading(1.6, grf=0.0))
+    assert c.obstacle_source == "invalid:all_zero_depth" and c.ignored_estimates == 0
+
+
 def test_non_finite_sensor_holds_last_command():
     c = SwingController()
     cmd = start_swing(c)

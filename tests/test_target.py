@@ -208,8 +208,9 @@ def test_whole_loop_over_loopback(tmp_path):
             if r.obstacle_source == "estimate"]
     assert used, (summary.text(), out)
     for spec, r, st in used:
-        # The controller planned with exactly what came over the link (f32) from the last frame before toe-off.
-        last = st["last_estimate"]
+        # The controller planned with exactly what came over the link (f32) from the last valid frame
+        # before toe-off (a later invalid one does not replace it).
+        last = st["last_valid_estimate"]
         assert last["valid"] and r.z_m == last["z_m"] and r.x_c == last["x_c"]
         if spec.task == "over":
             # ... which is the obstacle the synthetic camera saw (a frame or sign error would be far off).
