@@ -125,7 +125,13 @@ def test_quick_preset_summary_and_cli(tmp_path, capsys):
     assert args.func(args) == 0
     d = json.loads(out.read_text())
     assert d["synthetic"] and 0.0 <= d["success_rate"] <= 1.0 and d["n_trials"] == 7
-    assert "success_rate" in capsys.readouterr().out or True
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].startswith("stepsight simulate: preset quick, perception gt, seed 1 (synthetic")
+    summary_line = [ln for ln in printed if ln.startswith("cooperative:")]
+    assert len(summary_line) == 1 and summary_line[0].startswith(f"cooperative: {d['success_rate'] * 100:.1f}% of 7 trials (")
+    assert printed[-1] == f"wrote {out}"
+    rows = [ln for ln in printed if ln.startswith("cooperative ")]
+    assert [ln.split()[1] for ln in rows] == ["over", "on", "level"]  # one table row per task
     with pytest.raises(ValueError, match="controllers"):
         run_preset("quick", 2, "gt", ("magic",))
 
