@@ -406,11 +406,9 @@ class SwingController:
         self.phase = 0
         self.phase_times_s = {}
         self._knee_cmd = 0.0
-        self._vel_cmd = 0.0
         self._ankle_cmd = 0.0
         self._ankle0 = 0.0
         self._swing_t0 = 0.0
-        self._n = 0
         self._g1 = 0.0
         self._g2 = 0.0
         self._acc_ini = 0.0
@@ -490,7 +488,6 @@ class SwingController:
         self._swing_t0 = time_s
         self._ankle0 = s.ankle_angle_rad
         self._knee_cmd = min(max(s.knee_angle_rad, self.config.knee_min_rad), self.config.knee_max_rad)
-        self._vel_cmd = s.knee_velocity_rad_s
         self._mz_frozen = False
         self._saturated = False
         self.phase_times_s = {}
@@ -504,7 +501,6 @@ class SwingController:
     def _enter_phase(self, phase: int, time_s: float) -> None:
         self.phase = phase
         self.phase_times_s[phase] = time_s - self._swing_t0
-        self._n = 0
         self._g1 = 1.0
         self._g2 = 1.0
         self._acc_ini = self._acc
@@ -542,7 +538,6 @@ class SwingController:
             desired = (1.0 - g1) * desired + g1 * (s.knee_velocity_rad_s + self._g2 * self._acc_ini * c.dt_s)
             self._g1 = g1 * self._decay1
             self._g2 *= self._decay2
-        self._n += 1
         if not math.isfinite(desired):
             # Last line of defence: the saturation and clamp comparisons below would let NaN through.
             return self._fault(t)
@@ -561,7 +556,6 @@ class SwingController:
         if not math.isfinite(k):
             return self._fault(t)
         self._knee_cmd = k
-        self._vel_cmd = desired
         a = self._ankle0 * (1.0 - _min_jerk((t - self._swing_t0) / c.ankle_return_s))
         self._ankle_cmd = a
         return ActuatorCommand(t, k, desired, a, SWING, self.phase, False)
