@@ -33,7 +33,6 @@ summary gives the achieved tick rate, the period's jitter and the ticks that wer
 from __future__ import annotations
 
 import bisect
-import json
 import math
 import signal
 import sys
@@ -514,6 +513,7 @@ def run(args) -> int:
         summary.offline = [run_trial(sp, perception="camera") for sp in specs[:len(summary.results)]]
     print(summary.text())
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(summary.to_dict(), fh, indent=2)
+        from perception.jsonio import write_json
+
+        write_json(args.json, summary.to_dict(), indent=2)
     return 0

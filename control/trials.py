@@ -23,7 +23,6 @@ Controllers compared on the same trials (same seeds, same users):
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, replace
@@ -765,7 +764,7 @@ def _cli_run(args) -> int:
     summary["level_lift_floor"] = not args.no_level_lift_floor
     print(format_table(summary))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(summary, f, indent=1)
-        print(f"wrote {args.json}")
+        from perception.jsonio import write_json
+
+        write_json(args.json, summary)
     return 0

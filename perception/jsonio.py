@@ -23,3 +23,15 @@ def load_json(path, what: str, missing_hint: str = ""):
         raise FileNotFoundError(f"{what} not found: {path}{missing_hint}") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"{what} {path}: not valid JSON ({e})") from None
+
+
+def write_json(path, obj, indent: int = 1) -> Path:
+    """Write ``obj`` as JSON to ``path`` (parent folders made), print where, return the path.
+
+    What every ``--json OUT`` option of the command line does.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=indent))
+    print(f"wrote {path}")
+    return path

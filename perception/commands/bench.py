@@ -8,9 +8,7 @@ measured in the same run on the same frames. This is a benchmark, not a test: it
 
 from __future__ import annotations
 
-import json
 import os
-from pathlib import Path
 
 
 def register(subparsers) -> None:
@@ -54,10 +52,9 @@ def run(args) -> int:
     print(f"load average (1 min) during the run: {out.get('load_average_1min', float('nan')):.2f} "
           f"on {os.cpu_count()} cores (other processes slow every figure alike)")
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(out, indent=1))
-        print(f"wrote {path}")
+        from ..jsonio import write_json
+
+        write_json(args.json, out)
     return 0
 
 

@@ -19,7 +19,6 @@ sign as ``--accel=-0.3,-9.7,1.2``. Exit status: 0 for a valid estimate,
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -217,16 +216,15 @@ def run(args) -> int:
     est = estimate_obstacle(depth, intr, T, toe, PipelineConfig(mode=args.mode), foot_y_m=foot_y, timestamp_s=ts)
     print(format_summary(est, args.input, correction))
     if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
+        from ..jsonio import write_json
+
         d = est.to_dict()
         d["input"] = str(args.input)
         d["world_from_camera"] = np.asarray(T).tolist()
         d["foot_y_m"] = foot_y
         if correction is not None:
             d["ground_correction_deg"] = math.degrees(correction)
-        out.write_text(json.dumps(d, indent=1))
-        print(f"wrote {out}")
+        write_json(args.json, d)
     return 0 if est.valid else 1
 
 

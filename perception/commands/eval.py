@@ -8,8 +8,6 @@ figures (and per bin) for scripts; throughput is measured by the run itself.
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 
 
 def register(subparsers) -> None:
@@ -34,8 +32,7 @@ def run(args) -> int:
     report = evaluate(ds, mode=args.mode, pose=args.pose, jobs=args.jobs, progress=not args.no_progress)
     print(format_report(report))
     if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(report, indent=1))
-        print(f"wrote {out}")
+        from ..jsonio import write_json
+
+        write_json(args.json, report)
     return 0

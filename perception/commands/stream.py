@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import bisect
 import gc
-import json
 import math
 import signal
 import sys
@@ -515,8 +514,9 @@ def run(args) -> int:
             listener.close()
     print(summary.text())
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(summary.to_dict(), fh, indent=2)
+        from ..jsonio import write_json
+
+        write_json(args.json, summary.to_dict(), indent=2)
     return 0
 
 
