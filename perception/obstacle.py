@@ -376,10 +376,23 @@ def extract_obstacle(keypoints: np.ndarray, toe_xz_m, points_xz: np.ndarray | No
     pts = points_xz if refined else None
     plateaus, trans = elevation_profile(kp, pts, config)
     rises = rises_from_profile(plateaus, trans, toe_x)
+    gains = [plateaus[k + 1][2] - plateaus[k][2] for k, (_, s) in enumerate(trans) if s > 0]
+    # The elevation map starts at the toe, whose height z_t is known. A profile that is already up
+    # where the view begins (late in stance the frame's near edge sweeps past a close box's front
+    # face) rose between the toe and the nearest point seen: that rise is put at the nearest point,
+    # the latest the front can be, rather than letting the box's far edge or a noise step be x_c.
+    near_x = float(kp[0, 0]) if pts is None or len(pts) == 0 else float(min(kp[0, 0], np.min(pts[:, 0])))
+    first_gain = plateaus[0][2] - z_t
+    if first_gain >= config.rise_min_m:
+        rises = (Rise(height_m=float(plateaus[0][2]), distance_m=near_x - toe_x,
+                      tread_m=float(plateaus[0][1] - plateaus[0][0])),) + rises
+        gains = [first_gain] + gains
 
-    # the paper's literal reading on the key points
-    if len(kp) >= 2:
-        dz = np.diff(kp[:, 1])
+    # the paper's literal reading on the key points (with the toe as the map's first sample when
+    # the profile starts a rise above it, as above)
+    dz = np.diff(kp[:, 1]) if len(kp) >= 2 else np.zeros(0)
+    toe_rise = kp[0, 1] - z_t
+    if len(dz) and not (toe_rise >= config.rise_min_m and toe_rise > dz.max()):
         i = int(np.argmax(dz))
         x_change = _crossing_x(kp, i, i + 1, 0.5 * (kp[i, 1] + kp[i + 1, 1]))
     else:
@@ -389,7 +402,6 @@ def extract_obstacle(keypoints: np.ndarray, toe_xz_m, points_xz: np.ndarray | No
     if refined:
         z_raw = max(z_raw, max(h for _, _, h in plateaus))
         if rises:
-            gains = [plateaus[k + 1][2] - plateaus[k][2] for k, (_, s) in enumerate(trans) if s > 0]
             x_raw = rises[int(np.argmax(gains))].distance_m
     fallback = z_raw <= z_t + config.min_obstacle_height_m + _Z_EPS_M
     z_m = max(z_raw, z_t) + config.delta_m

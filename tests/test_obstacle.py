@@ -121,3 +121,25 @@ def test_estimate_rejects_a_non_finite_or_misshapen_toe():
                              reason="ok", toe_xz_m=np.array(toe))
     e = ObstacleEstimate.invalid("nan_toe", toe_xz_m=[np.nan, 0.1])
     assert not e.valid and np.all(np.isfinite(e.toe_xz_m)) and np.isfinite(e.z_m)
+
+
+@pytest.mark.parametrize("mode", ["paper", "refined"])
+def test_a_box_whose_front_left_the_view_is_put_at_the_nearest_point_seen(mode):
+    """Late in stance the frame's near edge sweeps past a close box's front face: the profile starts
+    on the box top and drops at its far edge. x_c must not be the far edge (the foot would hit the box)."""
+    kp = np.array([[0.22, 0.04], [0.26, 0.04], [0.30, 0.04], [0.34, 0.0], [0.40, 0.0], [0.46, 0.001]])
+    pts = np.array([[x, z] for x in np.arange(0.219, 0.333, 0.002) for z in (0.04,)]
+                   + [[x, 0.0] for x in np.arange(0.334, 0.48, 0.002)])
+    cfg = ExtractionConfig(mode=mode, min_obstacle_height_m=0.02 if mode == "refined" else 0.0)
+    e = extract_obstacle(kp, (0.0, 0.0), pts, cfg)
+    assert not e.fallback and abs(e.z_m_raw - 0.04) < 1e-9
+    assert abs(e.x_c - 0.219) < 0.002  # the nearest point seen, not the far edge at 0.333
+    if mode == "refined":
+        assert abs(e.rises[0].distance_m - 0.219) < 0.002 and abs(e.rises[0].height_m - 0.04) < 1e-3
+
+
+def test_a_profile_starting_on_the_ground_is_unchanged_by_the_toe_sample():
+    kp = np.array([[0.1, 0.0], [0.3, 0.0], [0.5, 0.08], [0.7, 0.08]])
+    for mode in ("paper", "refined"):
+        e = extract_obstacle(kp, (0.0, 0.0), None, ExtractionConfig(mode=mode))
+        assert abs(e.x_c - 0.4) < 1e-9 and len(e.rises) == 1
